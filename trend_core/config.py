@@ -1,0 +1,227 @@
+"""Every hyperparameter as a validated pydantic model, loaded from TOML + environment.
+
+Precedence: defaults < TOML file < ``TREND_<SECTION>__<KEY>`` environment variables.
+Defaults are the paper's (section V-A), then PEBBLE's / RIME's where the paper is silent.
+A bad value raises :class:`ConfigError` naming the dotted key, before anything starts.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+import tomllib
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class ConfigError(ValueError):
+    """A configuration value is wrong; the message names the key."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class EnvConfig(_Section):
+    task: Literal["button-press-v3", "drawer-open-v3", "hammer-v3"] = "button-press-v3"
+    render_width: int = Field(224, ge=16, le=1024)
+    render_height: int = Field(224, ge=16, le=1024)
+    camera: str | None = None  # None: the task's default camera (trend_core.envs.TASKS)
+    episode_length: int = Field(500, ge=2, le=500)  # Meta-World's 500; shorter only for tests
+
+
+class DemoConfig(_Section):
+    num_demos: int | None = Field(None, ge=0, le=100)  # None: paper's 1 / 2 / 3 per task
+    path: str | None = None  # load from here instead of generating with the scripted expert
+    seed: int = 10_000  # demo episodes use their own seeds, apart from training episodes
+
+
+class RewardConfig(_Section):
+    ensemble_size: int = Field(3, ge=1, le=8)
+    hidden: int = Field(256, ge=8)
+    layers: int = Field(3, ge=1)
+    lr: float = Field(3e-4, gt=0)
+    batch_size: int = Field(128, ge=2)  # pairs per minibatch
+    selector: Literal["tri", "self", "none", "rime"] = "tri"
+    gamma: float = Field(0.6, gt=0, le=1)  # selection rate of tri/self
+    # Options beyond the paper, off by default (bench/denoise.py compares them):
+    warmup_epochs: int = Field(0, ge=0)  # ramp the keep-rate from 1 to gamma over this many epochs
+    gamma_auto: bool = False  # keep-rate = 1 - (noise rate estimated from the peers' disagreement)
+    gamma_min: float = Field(0.5, gt=0, le=1)  # floor of the estimated keep-rate
+    agree: bool = False  # tri: keep a pair only if the peer and the third model both rank it small-loss
+    flip_confident: float | None = Field(None, gt=0.5, lt=1)  # flip a pair both others reject this surely
+    rime_alpha: float = 0.5  # RIME: tau_lower = -ln(rho) + alpha*rho + beta_t * s
+    rime_beta_max: float = 3.0
+    rime_beta_min: float = 1.0
+    rime_beta_decay_rounds: int = 30
+    rime_flip_tau: float = 1e-3  # RIME: flip when KL > -ln(tau)
+    num_interact: int = Field(5000, ge=1)  # env steps between reward rounds
+    reward_batch: int = Field(100, ge=1)  # queries per round
+    max_feedback: int = Field(20_000, ge=0)  # total query budget of a run
+    epochs: int = Field(10, ge=1)  # reward_update: epochs per round
+    early_stop_acc: float = Field(0.97, gt=0, le=1)
+    segment_length: int = Field(50, ge=2, le=500)
+    bf16: bool = False  # bf16 autocast for reward training (CPU/GPU)
+
+
+class QueryConfig(_Section):
+    sampling: Literal["disagreement", "uniform"] = "disagreement"
+    candidate_multiplier: int = Field(10, ge=1)
+    pool_episodes: int = Field(100, ge=1)  # segment pool keeps the last N episodes
+    first_round_uniform: bool = True
+
+
+class TeacherConfig(_Section):
+    eps: float = Field(0.4, ge=0, le=1)  # flip probability
+    # B-Pref knobs: beta=None is the perfectly rational teacher; gamma discounts early steps.
+    beta: float | None = Field(None, gt=0)
+    gamma: float = Field(1.0, gt=0, le=1)
+    skip_threshold: float = Field(0.0, ge=0)  # skip pairs whose both returns are below this
+    equal_threshold: float = Field(0.0, ge=0)  # equal label when |R0-R1| below this
+    seed: int = 7
+
+
+class SACConfig(_Section):
+    batch_size: int = Field(512, ge=2)
+    actor_lr: float = Field(3e-4, gt=0)
+    critic_lr: float = Field(3e-4, gt=0)
+    alpha_lr: float = Field(1e-4, gt=0)
+    init_temperature: float = Field(0.1, gt=0)
+    discount: float = Field(0.99, ge=0, lt=1)
+    tau: float = Field(0.005, gt=0, le=1)
+    target_update_every: int = Field(2, ge=1)
+    actor_update_every: int = Field(1, ge=1)
+    hidden: int = Field(256, ge=8)
+    layers: int = Field(3, ge=1)
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+    seed_steps: int = Field(1000, ge=0)  # uniform-random actions before the first update
+    updates_per_step: float = Field(1.0, gt=0)
+    replay_capacity: int = Field(1_000_000, ge=1000)
+    bf16: bool = False  # bf16 autocast for SAC updates
+
+    @model_validator(mode="after")
+    def _log_std_order(self) -> SACConfig:
+        if self.log_std_min >= self.log_std_max:
+            raise ValueError("log_std_min must be below log_std_max")
+        return self
+
+
+class BCConfig(_Section):
+    enabled: bool = True  # False: no demos at all (TREND w/o demos, PEBBLE, RIME)
+    pretrain_steps: int = Field(2000, ge=0)
+    pretrain_lr: float = Field(1e-3, gt=0)
+    pretrain_batch: int = Field(256, ge=1)
+    lambda_bc: float = Field(4.0, ge=0)  # regulariser weight; 0 turns the online BC term off
+    alpha_start: float = Field(0.5, ge=0, lt=1)  # share of each SAC batch drawn from demos
+    alpha_end: float = Field(0.25, ge=0, lt=1)
+    alpha_decay_steps: int = Field(50_000, ge=1)
+    # Paper is silent on whether demo transitions also train the critic. Default: no, the
+    # critic sees only replay data and demos act purely as the actor's BC regulariser.
+    expert_in_critic: bool = False
+
+
+class TrainConfig(_Section):
+    seed: int = 0
+    total_steps: int = Field(100_000, ge=1)
+    eval_every: int = Field(10_000, ge=1)
+    eval_episodes: int = Field(10, ge=1)
+    checkpoint_every: int = Field(10_000, ge=1)
+    log_every: int = Field(1000, ge=1)
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    torch_threads: int = Field(0, ge=0)  # 0: leave torch's default
+    online: bool = True  # False: BC pretraining only (the paper's "BC" baseline)
+    seed_actions: Literal["auto", "random", "policy"] = "auto"  # auto: BC policy if demos, else random
+    checkpoint_keep: int = Field(2, ge=1)
+
+
+class TrendConfig(_Section):
+    run: str = Field("default", pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    env: EnvConfig = EnvConfig()
+    demos: DemoConfig = DemoConfig()
+    reward: RewardConfig = RewardConfig()
+    query: QueryConfig = QueryConfig()
+    teacher: TeacherConfig = TeacherConfig()
+    sac: SACConfig = SACConfig()
+    bc: BCConfig = BCConfig()
+    train: TrainConfig = TrainConfig()
+
+    @property
+    def num_demos(self) -> int:
+        from trend_core.envs import task_spec
+
+        if not self.bc.enabled:
+            return 0
+        return task_spec(self.env.task).num_demos if self.demos.num_demos is None else self.demos.num_demos
+
+
+ENV_PREFIX = "TREND_"
+
+
+def _parse_env_value(raw: str) -> Any:
+    """Interpret an override as a TOML value (numbers, booleans, arrays), else as a string."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def _env_overrides(environ: dict[str, str]) -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for name, raw in environ.items():
+        key = name[len(ENV_PREFIX):] if name.startswith(ENV_PREFIX) else ""
+        if "__" not in key and key != "RUN":
+            continue
+        path = [p.lower() for p in key.split("__")]
+        node = tree
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"environment variable {name} conflicts with another override")
+        node[path[-1]] = _parse_env_value(raw)
+    return tree
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def format_validation_error(err: ValidationError, source: str) -> str:
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"]) or "<root>"
+        lines.append(f"config key '{key}': {e['msg']} (got {e.get('input')!r})")
+    return f"invalid configuration ({source}):\n  " + "\n  ".join(lines)
+
+
+def load_config(
+    path: str | Path | None = None,
+    environ: dict[str, str] | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> TrendConfig:
+    """Load TOML at ``path`` (optional), apply env overrides and explicit ``overrides``."""
+    data: dict[str, Any] = {}
+    source = "defaults"
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {p}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file {p} is not valid TOML: {e}") from None
+        source = str(p)
+    env = _env_overrides(dict(os.environ if environ is None else environ))
+    if env:
+        source += " + environment"
+    data = _merge(data, env)
+    if overrides:
+        data = _merge(data, overrides)
+    try:
+        return TrendConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, source)) from None

@@ -1,0 +1,183 @@
+"""Meta-World v3 tasks: env factory, physics-state capture/restore and offscreen rendering.
+
+Each reset draws fresh, seeded object/goal positions (Meta-World's MT1 would cycle 50 fixed
+ones). The physics state captured per step is enough to re-render that step pixel-exactly in
+another process: qpos, qvel, mocap pose per step, plus the episode's body/site placement.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+TASK_NAMES = ("button-press-v3", "drawer-open-v3", "hammer-v3")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    num_demos: int  # paper: 1 / 2 / 3 demonstrations
+    camera: str  # Meta-World camera used for clips and VLM images
+    expert_policy: str  # class name in metaworld.policies
+    instruction: str  # goal text shown to annotators and VLMs
+
+
+TASKS: dict[str, TaskSpec] = {
+    "button-press-v3": TaskSpec(
+        "button-press-v3", 1, "corner", "SawyerButtonPressV3Policy", "to press the red button in"
+    ),
+    "drawer-open-v3": TaskSpec(
+        "drawer-open-v3", 2, "corner", "SawyerDrawerOpenV3Policy", "to open the drawer"
+    ),
+    "hammer-v3": TaskSpec(
+        "hammer-v3", 3, "corner3", "SawyerHammerV3Policy", "to hammer the nail into the wall"
+    ),
+}
+
+EPISODE_LENGTH = 500  # Meta-World's max_path_length; episodes end by truncation, never terminally
+
+
+def task_spec(task: str) -> TaskSpec:
+    try:
+        return TASKS[task]
+    except KeyError:
+        raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASK_NAMES)}") from None
+
+
+class MetaWorldEnv:
+    """One Meta-World task with fresh random positions at every reset, seeded once.
+
+    ``step`` returns (obs, true_reward, success, truncated). Observations are float32.
+    """
+
+    def __init__(self, task: str, seed: int, episode_length: int = EPISODE_LENGTH):
+        task_spec(task)
+        import metaworld  # noqa: F401  (registers the gymnasium ids)
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self._gym = gym.make("Meta-World/goal_observable", env_name=task, seed=seed)
+        self.env = self._gym.unwrapped
+        # Fresh positions every reset instead of the 50 pre-generated ones.
+        self.env._freeze_rand_vec = False
+        self.env.seeded_rand_vec = True
+        self.task = task
+        self.seed = seed
+        self.obs_dim = int(self.env.observation_space.shape[0])
+        self.act_dim = int(self.env.action_space.shape[0])
+        self.env.max_path_length = min(int(self.env.max_path_length), episode_length)
+        self.max_steps = int(self.env.max_path_length)
+        self._first_reset = True
+        self.t = 0
+
+    @property
+    def model(self):
+        return self.env.model
+
+    @property
+    def data(self):
+        return self.env.data
+
+    def reset(self) -> np.ndarray:
+        if self._first_reset:
+            obs, _ = self.env.reset(seed=self.seed)
+            self._first_reset = False
+        else:
+            obs, _ = self.env.reset()
+        self.t = 0
+        return obs.astype(np.float32)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
+        action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        obs, reward, _terminated, truncated, info = self.env.step(action)
+        self.t += 1
+        truncated = bool(truncated) or self.t >= self.max_steps
+        return obs.astype(np.float32), float(reward), bool(info["success"]), truncated
+
+    def capture(self) -> PhysicsStep:
+        d = self.env.data
+        return PhysicsStep(d.qpos.copy(), d.qvel.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
+
+    def placement(self) -> Placement:
+        """The episode's randomised object/goal placement (constant within an episode)."""
+        m = self.env.model
+        return Placement(m.body_pos.copy(), m.site_pos.copy())
+
+    def rng_state(self) -> dict:
+        return self.env.np_random.bit_generator.state
+
+    def set_rng_state(self, state: dict) -> None:
+        self._first_reset = False  # the seed is already in the restored generator
+        self.env.np_random.bit_generator.state = state
+
+    def close(self) -> None:
+        self._gym.close()
+
+
+@dataclass
+class PhysicsStep:
+    qpos: np.ndarray
+    qvel: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+
+
+@dataclass
+class Placement:
+    body_pos: np.ndarray
+    site_pos: np.ndarray
+
+
+def restore(env: MetaWorldEnv, placement: Placement, step: PhysicsStep) -> None:
+    """Put ``env`` into a recorded state so that rendering reproduces the recorded frame."""
+    import mujoco
+
+    m, d = env.env.model, env.env.data
+    m.body_pos[:] = placement.body_pos
+    m.site_pos[:] = placement.site_pos
+    d.qpos[:] = step.qpos
+    d.qvel[:] = step.qvel
+    d.mocap_pos[:] = step.mocap_pos
+    d.mocap_quat[:] = step.mocap_quat
+    mujoco.mj_forward(m, d)
+
+
+def ensure_gl_backend() -> None:
+    """Offscreen rendering needs EGL or OSMesa; default to EGL when the user set neither."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if os.environ["MUJOCO_GL"] == "osmesa":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+
+class FrameRenderer:
+    """Offscreen RGB frames of an env's current state, upright, from the task's camera.
+
+    Shadows, reflections and skybox are off: 3-5x faster and irrelevant for preferences.
+    """
+
+    def __init__(self, env: MetaWorldEnv, width: int = 224, height: int = 224, camera: str | None = None):
+        ensure_gl_backend()
+        import mujoco
+
+        self._mujoco = mujoco
+        self.env = env
+        self.camera = camera or task_spec(env.task).camera
+        self._renderer = mujoco.Renderer(env.model, height, width)
+        self._option = mujoco.MjvOption()
+
+    def render(self) -> np.ndarray:
+        mj = self._mujoco
+        self._renderer.update_scene(self.env.data, camera=self.camera, scene_option=self._option)
+        flags = self._renderer.scene.flags
+        flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
+        flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
+        flags[mj.mjtRndFlag.mjRND_SKYBOX] = 0
+        # MuJoCo's offscreen buffer is bottom-up: flip to an upright image.
+        return np.ascontiguousarray(self._renderer.render()[::-1])
+
+    def close(self) -> None:
+        self._renderer.close()

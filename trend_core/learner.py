@@ -1,0 +1,243 @@
+"""The TREND learning object: segments in, queries out, labels in; trains reward and policy.
+
+This is the one object both the in-process driver (``trend train``) and the learner service
+feed. It holds no env, no network and no thread. Order of work over a run:
+
+    BC pretraining on the demos (replaces PEBBLE's unsupervised phase)
+    repeat: add_segment(...)                       # actors' data, rewards from r_hat
+            every num_interact env steps: make_queries() -> labels -> add_labels() -> train_reward()
+                                          (train_reward relabels the whole replay buffer)
+            update()                               # SAC + lambda_BC * BC, alpha(t) demo share
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from trend_core.config import TrendConfig
+from trend_core.demos import Demos
+from trend_core.queries import SegmentPool, sample_queries
+from trend_core.replay import ReplayBuffer, concat_batches, expert_fraction, to_tensors
+from trend_core.reward import RewardEnsemble
+from trend_core.reward_training import PreferenceDataset, RewardTrainer, RoundStats
+from trend_core.sac import SAC
+from trend_core.segments import Segment
+from trend_core.teacher import NO_PREFERENCE, rational_label
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+@dataclass
+class Query:
+    query_id: int
+    seg0: int
+    seg1: int
+    round: int
+
+
+class TrendLearner:
+    def __init__(self, cfg: TrendConfig, obs_dim: int, act_dim: int, demos: Demos | None = None,
+                 device: torch.device | None = None):
+        self.cfg = cfg
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.device = device or resolve_device(cfg.train.device)
+        seed = cfg.train.seed
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        rc = cfg.reward
+        self.ensemble = RewardEnsemble(obs_dim, act_dim, rc.ensemble_size, rc.hidden, rc.layers, seed).to(self.device)
+        self.reward_trainer = RewardTrainer(self.ensemble, rc, self.device, seed)
+        torch.manual_seed(seed + 1)
+        self.sac = SAC(obs_dim, act_dim, cfg.sac, self.device)
+        self.replay = ReplayBuffer(obs_dim, act_dim, cfg.sac.replay_capacity)
+        self.pool = SegmentPool(cfg.query.pool_episodes)
+        capacity = max(rc.max_feedback, rc.reward_batch) + rc.reward_batch
+        self.prefs = PreferenceDataset(obs_dim, act_dim, rc.segment_length, capacity)
+        self.demos = demos if demos is not None and len(demos) > 0 else None
+        self.expert: ReplayBuffer | None = None
+        if self.demos is not None:
+            t = self.demos.transitions()
+            self.expert = ReplayBuffer(obs_dim, act_dim, max(len(t["obs"]), 1000))
+            self.expert.add_batch(t["obs"], t["act"], t["next_obs"], np.zeros(len(t["obs"]), np.float32),
+                                  t["terminal"])
+        self.env_steps = 0
+        self.reward_rounds = 0
+        self.feedback_used = 0  # queries answered with a usable label
+        self.queries_asked = 0
+        self.next_query_id = 0
+        self.next_round_at = cfg.sac.seed_steps  # first reward round when seed steps are done
+        self.pending: dict[int, Query] = {}
+        self.policy_version = 0
+        self.last_round: RoundStats | None = None
+        self.labels_seen: set[int] = set()
+
+    # ---- data in -------------------------------------------------------------------------
+    def add_segment(self, seg: Segment) -> int:
+        """Store a segment: its transitions go to replay (reward = current r_hat), itself to the pool."""
+        h = seg.length
+        obs, nxt = seg.obs[:-1], seg.obs[1:]
+        r_hat = self.reward_of(obs, seg.actions)
+        self.replay.add_batch(obs, seg.actions, nxt, r_hat, seg.terminals)
+        self.env_steps += h
+        if h == self.cfg.reward.segment_length:  # only full-length segments can be compared
+            return self.pool.add(seg)
+        return -1
+
+    @torch.no_grad()
+    def reward_of(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        return self.ensemble.reward(torch.as_tensor(obs, device=self.device),
+                                    torch.as_tensor(act, device=self.device)).cpu().numpy()
+
+    # ---- preference queries --------------------------------------------------------------
+    def feedback_left(self) -> int:
+        return self.cfg.reward.max_feedback - self.queries_asked
+
+    def wants_queries(self) -> bool:
+        return (self.env_steps >= self.next_round_at and self.feedback_left() > 0 and len(self.pool) >= 2
+                and not self.pending)
+
+    def make_queries(self) -> list[Query]:
+        """Pairs to label this round (uniform the first round, disagreement afterwards)."""
+        qc, rc = self.cfg.query, self.cfg.reward
+        n = min(rc.reward_batch, self.feedback_left())
+        uniform = qc.sampling == "uniform" or (qc.first_round_uniform and self.reward_rounds == 0)
+        pairs = sample_queries(self.pool, n, self.rng, None if uniform else self.ensemble, self.device,
+                               qc.candidate_multiplier)
+        out = []
+        for a, b in pairs:
+            q = Query(self.next_query_id, int(a), int(b), self.reward_rounds)
+            self.next_query_id += 1
+            self.pending[q.query_id] = q
+            out.append(q)
+        self.queries_asked += len(out)
+        return out
+
+    def add_labels(self, labels: dict[int, float]) -> int:
+        """Labels by query id: y in {0, 0.5, 1}, or NO_PREFERENCE (stored nowhere, not trained on).
+        Unknown or repeated ids are ignored (a restarted labeller may resend). Returns how many
+        pairs entered the preference dataset."""
+        rows = []
+        for qid, y in labels.items():
+            q = self.pending.pop(qid, None)
+            if q is None or qid in self.labels_seen:
+                continue
+            self.labels_seen.add(qid)
+            if y == NO_PREFERENCE or q.seg0 not in self.pool.segments or q.seg1 not in self.pool.segments:
+                continue
+            rows.append((q, float(y)))
+        if rows:
+            s0 = [self.pool.get(q.seg0) for q, _ in rows]
+            s1 = [self.pool.get(q.seg1) for q, _ in rows]
+            obs = np.stack([np.stack([a.obs[:-1], b.obs[:-1]]) for a, b in zip(s0, s1, strict=True)])
+            act = np.stack([np.stack([a.actions, b.actions]) for a, b in zip(s0, s1, strict=True)])
+            y_true = rational_label(np.array([a.true_return for a in s0]), np.array([b.true_return for b in s1]))
+            self.prefs.add(obs, act, np.array([y for _, y in rows], np.float32), y_true)
+            self.feedback_used += len(rows)
+        return len(rows)
+
+    def abandon_pending(self) -> int:
+        """Give up on unanswered queries (labeller timeout); their budget stays spent."""
+        n = len(self.pending)
+        self.pending.clear()
+        return n
+
+    def train_reward(self) -> RoundStats:
+        """One reward round on every label so far, then relabel replay (and demos) with r_hat."""
+        stats = self.reward_trainer.train_round(self.prefs)
+        self.reward_rounds += 1
+        self.next_round_at = self.env_steps + self.cfg.reward.num_interact
+        self.replay.relabel(self.reward_of)
+        if self.expert is not None:
+            self.expert.relabel(self.reward_of)
+        self.last_round = stats
+        return stats
+
+    def skip_round(self) -> None:
+        """No labels arrived this round: try again after the next interval."""
+        self.next_round_at = self.env_steps + self.cfg.reward.num_interact
+
+    # ---- policy --------------------------------------------------------------------------
+    def pretrain_bc(self, progress=None) -> list[float]:
+        if self.demos is None or self.cfg.bc.pretrain_steps == 0:
+            return []
+        t = self.demos.transitions()
+        g = torch.Generator(device=self.device).manual_seed(self.cfg.train.seed)
+        bc = self.cfg.bc
+        losses = self.sac.pretrain_bc(torch.as_tensor(t["obs"], device=self.device),
+                                      torch.as_tensor(t["act"], device=self.device),
+                                      bc.pretrain_steps, bc.pretrain_lr, bc.pretrain_batch, g, progress)
+        self.policy_version += 1
+        return losses
+
+    def ready_to_update(self) -> bool:
+        return self.env_steps >= self.cfg.sac.seed_steps and self.reward_rounds > 0 and len(self.replay) > 0
+
+    def alpha_demo(self) -> float:
+        bc = self.cfg.bc
+        return expert_fraction(self.env_steps, bc.alpha_start, bc.alpha_end, bc.alpha_decay_steps)
+
+    def update(self) -> dict[str, float]:
+        """One SAC step; with demos, alpha(t) of the batch is demo data for the BC term."""
+        cfg = self.cfg
+        bs = cfg.sac.batch_size
+        use_bc = self.expert is not None and cfg.bc.lambda_bc > 0
+        n_exp = int(round(self.alpha_demo() * bs)) if use_bc else 0
+        rb = self.replay.sample(bs - n_exp, self.rng)
+        if n_exp:
+            eb = self.expert.sample(n_exp, self.rng)
+            critic_np = concat_batches(rb, eb) if cfg.bc.expert_in_critic else rb
+            crit, e = to_tensors(critic_np, self.device), to_tensors(eb, self.device)
+            actor_obs = crit["obs"][: bs - n_exp]
+            info = self.sac.update(crit, actor_obs, e["obs"], e["act"], cfg.bc.lambda_bc)
+        else:
+            crit = to_tensors(rb, self.device)
+            info = self.sac.update(crit, crit["obs"])
+        return info
+
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        return self.sac.act(obs, deterministic)
+
+    def policy_weights(self) -> tuple[int, bytes]:
+        """(version, serialized actor state_dict) for actors."""
+        buf = io.BytesIO()
+        torch.save({k: v.detach().cpu() for k, v in self.sac.actor.state_dict().items()}, buf)
+        return self.policy_version, buf.getvalue()
+
+    def bump_policy_version(self) -> int:
+        self.policy_version += 1
+        return self.policy_version
+
+    # ---- checkpoint ----------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "sac": self.sac.state_dict(), "ensemble": self.ensemble.state_dict(),
+            "reward_trainer": self.reward_trainer.state_dict(), "replay": self.replay.state_dict(),
+            "pool": self.pool.state_dict(), "prefs": self.prefs.state_dict(),
+            "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+            "counters": {k: getattr(self, k) for k in (
+                "env_steps", "reward_rounds", "feedback_used", "queries_asked", "next_query_id",
+                "next_round_at", "policy_version")},
+            "pending": dict(self.pending), "labels_seen": sorted(self.labels_seen),
+        }
+
+    def load_state_dict(self, s: dict) -> None:
+        self.sac.load_state_dict(s["sac"])
+        self.ensemble.load_state_dict(s["ensemble"])
+        self.reward_trainer.load_state_dict(s["reward_trainer"])
+        self.replay.load_state_dict(s["replay"])
+        self.pool.load_state_dict(s["pool"])
+        self.prefs.load_state_dict(s["prefs"])
+        self.rng.bit_generator.state = s["rng"]
+        torch.set_rng_state(s["torch_rng"])
+        for k, v in s["counters"].items():
+            setattr(self, k, v)
+        self.pending = dict(s["pending"])
+        self.labels_seen = set(s["labels_seen"])

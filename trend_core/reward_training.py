@@ -1,0 +1,166 @@
+"""Training the reward ensemble on labelled pairs with a selector (one reward round).
+
+Each model draws its own minibatch order (diversity through sample order, as the paper asks).
+For model k's minibatch the selector ranks the pairs with every model's loss on that same
+minibatch, so "peer j's small-loss pairs" are always judged on the data model k is about to use.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from trend_core.config import RewardConfig
+from trend_core.reward import RewardEnsemble, preference_loss, prob_second_preferred, segment_returns
+from trend_core.selection import Selector
+
+
+class PreferenceDataset:
+    """Growing store of labelled pairs: segments (obs, act), label y, and (if known) the truth."""
+
+    def __init__(self, obs_dim: int, act_dim: int, seg_len: int, capacity: int = 100_000):
+        self.obs = np.zeros((capacity, 2, seg_len, obs_dim), np.float32)
+        self.act = np.zeros((capacity, 2, seg_len, act_dim), np.float32)
+        self.y = np.zeros(capacity, np.float32)
+        self.y_true = np.full(capacity, np.nan, np.float32)  # NaN when the truth is unknown
+        self.n = 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def add(self, obs: np.ndarray, act: np.ndarray, y: np.ndarray, y_true: np.ndarray | None = None) -> None:
+        m = len(y)
+        if self.n + m > len(self.y):
+            raise OverflowError(f"preference dataset full ({len(self.y)} pairs)")
+        sl = slice(self.n, self.n + m)
+        self.obs[sl], self.act[sl], self.y[sl] = obs, act, y
+        if y_true is not None:
+            self.y_true[sl] = y_true
+        self.n += m
+
+    def state_dict(self) -> dict:
+        n = self.n
+        return {"obs": self.obs[:n].copy(), "act": self.act[:n].copy(), "y": self.y[:n].copy(),
+                "y_true": self.y_true[:n].copy()}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.n = 0
+        self.add(s["obs"], s["act"], s["y"], s["y_true"])
+
+
+@dataclass
+class RoundStats:
+    epochs: int = 0
+    train_acc: float = 0.0  # ensemble accuracy against the given labels, last epoch
+    loss: float = 0.0
+    selected_frac: float = 0.0  # share of (model, pair) slots trained on
+    clean_ratio: float = float("nan")  # share of trained-on targets that agree with the truth
+    epoch_clean_ratio: list[float] = field(default_factory=list)
+
+
+class RewardTrainer:
+    def __init__(self, ensemble: RewardEnsemble, cfg: RewardConfig, device: torch.device, seed: int = 0):
+        self.ensemble = ensemble
+        self.cfg = cfg
+        self.device = device
+        self.selector = Selector(cfg)
+        self.opts = [torch.optim.Adam(m.parameters(), lr=cfg.lr) for m in ensemble.members]
+        self.rng = np.random.default_rng(seed)
+
+    def _autocast(self):
+        if self.cfg.bf16:
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def train_round(self, data: PreferenceDataset, epochs: int | None = None,
+                    early_stop_acc: float | None = None) -> RoundStats:
+        epochs = self.cfg.epochs if epochs is None else epochs
+        early = self.cfg.early_stop_acc if early_stop_acc is None else early_stop_acc
+        self.selector.start_round()
+        stats = RoundStats()
+        for epoch in range(epochs):
+            ep = self.train_epoch(data, epoch)
+            stats.epochs = epoch + 1
+            stats.train_acc, stats.loss, stats.selected_frac = ep["acc"], ep["loss"], ep["selected_frac"]
+            stats.epoch_clean_ratio.append(ep["clean_ratio"])
+            if ep["acc"] >= early:
+                break
+        valid = [c for c in stats.epoch_clean_ratio if c == c]
+        stats.clean_ratio = float(np.mean(valid)) if valid else float("nan")
+        return stats
+
+    def train_epoch(self, data: PreferenceDataset, epoch: int) -> dict[str, float]:
+        n, bs, k_models = len(data), self.cfg.batch_size, len(self.ensemble)
+        if n == 0:
+            return {"acc": 0.0, "loss": 0.0, "selected_frac": 0.0, "clean_ratio": float("nan")}
+        perms = [self.rng.permutation(n) for _ in range(k_models)]
+        correct = total = 0
+        loss_sum = 0.0
+        kept = slots = clean = known = 0
+        for start in range(0, n, bs):
+            for k in range(k_models):
+                idx = perms[k][start:start + bs]
+                obs = torch.as_tensor(data.obs[idx], device=self.device)
+                act = torch.as_tensor(data.act[idx], device=self.device)
+                y = torch.as_tensor(data.y[idx], device=self.device)
+                needed = self.selector.inputs_for(k, k_models)
+                with self._autocast():
+                    own = segment_returns(self.ensemble.members[k], obs, act).float()
+                    with torch.no_grad():
+                        # Models the selector does not look at get a placeholder (never read).
+                        rets = [own.detach() if i == k or i not in needed else
+                                segment_returns(m, obs, act).float()
+                                for i, m in enumerate(self.ensemble.members)]
+                rets_t = torch.stack(rets)  # (K, B, 2)
+                losses = torch.stack([preference_loss(r, y) for r in rets_t])
+                probs = torch.stack([prob_second_preferred(r) for r in rets_t])
+                sel = self.selector.select(losses, probs, y, epoch)
+                mask, target = sel.mask[k], sel.target[k]
+                loss_k = preference_loss(own, target)
+                loss = (loss_k * mask).sum() / mask.sum().clamp(min=1)
+                self.opts[k].zero_grad(set_to_none=True)
+                loss.backward()
+                self.opts[k].step()
+
+                loss_sum += float(loss) * len(idx)
+                decided = y != 0.5
+                correct += int(((own.detach()[:, 1] > own.detach()[:, 0]).float() == y)[decided].sum())
+                total += int(decided.sum())
+                kept += int(mask.sum())
+                slots += len(idx)
+                yt = data.y_true[idx]
+                has = ~np.isnan(yt)
+                if has.any():
+                    m_np = mask.cpu().numpy() & has
+                    clean += int((target.cpu().numpy()[m_np] == yt[m_np]).sum())
+                    known += int(m_np.sum())
+        return {
+            "acc": correct / max(total, 1),
+            "loss": loss_sum / (n * k_models),
+            "selected_frac": kept / max(slots, 1),
+            "clean_ratio": clean / known if known else float("nan"),
+        }
+
+    @torch.no_grad()
+    def accuracy(self, obs: np.ndarray, act: np.ndarray, y: np.ndarray) -> float:
+        """Ensemble-mean accuracy on pairs with a strict preference (held-out evaluation)."""
+        p = self.ensemble.preference_probs(torch.as_tensor(obs, device=self.device),
+                                           torch.as_tensor(act, device=self.device)).mean(0).cpu().numpy()
+        decided = y != 0.5
+        return float(((p > 0.5).astype(np.float32) == y)[decided].mean())
+
+    def state_dict(self) -> dict:
+        return {"opts": [o.state_dict() for o in self.opts], "rng": self.rng.bit_generator.state,
+                "selector": {"rounds": self.selector.rounds, "kl_max": self.selector._kl_max,
+                             "kl_var": self.selector._kl_var}}
+
+    def load_state_dict(self, s: dict) -> None:
+        for o, so in zip(self.opts, s["opts"], strict=True):
+            o.load_state_dict(so)
+        self.rng.bit_generator.state = s["rng"]
+        self.selector.rounds = s["selector"]["rounds"]
+        self.selector._kl_max = s["selector"]["kl_max"]
+        self.selector._kl_var = s["selector"]["kl_var"]

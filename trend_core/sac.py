@@ -1,0 +1,204 @@
+"""Soft Actor-Critic with the behaviour-cloning regulariser of TREND (eqs. 6-7).
+
+    L_actor = E_{s~replay}[ alpha * log pi(a|s) - min_i Q_i(s, a) ]  +  lambda_BC * E_{(s,a)~demos} ||mu(s) - a||^2
+    L_critic = sum_i E[(Q_i(s,a) - y)^2],  y = r_hat + gamma * not_done * (min_i Q'_i(s', a') - alpha * log pi(a'|s'))
+    L_alpha = E[ -log_alpha * (log pi(a|s) + target_entropy) ]
+
+The twin critics are one module with batched weights (one matmul per layer for both).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from trend_core.config import SACConfig
+from trend_core.reward import mlp
+
+
+class EnsembleLinear(nn.Module):
+    """E independent linear layers applied with one batched matmul: (E, B, in) -> (E, B, out)."""
+
+    def __init__(self, e: int, inp: int, out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(e, inp, out))
+        self.bias = nn.Parameter(torch.empty(e, 1, out))
+        bound = 1.0 / math.sqrt(inp)  # same init as nn.Linear, per member
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class TwinCritic(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, layers: int, n: int = 2):
+        super().__init__()
+        dims = [obs_dim + act_dim] + [hidden] * layers
+        self.n = n
+        self.layers = nn.ModuleList(EnsembleLinear(n, a, b) for a, b in zip(dims[:-1], dims[1:], strict=True))
+        self.out = EnsembleLinear(n, hidden, 1)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """(n, B) Q-values."""
+        x = torch.cat([obs, act], -1).unsqueeze(0).expand(self.n, -1, -1)
+        for layer in self.layers:
+            x = F.relu(layer(x))
+        return self.out(x).squeeze(-1)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed diagonal Gaussian; log-std squashed into [log_std_min, log_std_max]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, layers: int, log_std_min: float,
+                 log_std_max: float):
+        super().__init__()
+        self.net = mlp(obs_dim, 2 * act_dim, hidden, layers)
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_std = self.net(obs).chunk(2, dim=-1)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
+        return mu, log_std
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(action, log_prob, deterministic action) with the tanh change-of-variables correction."""
+        mu, log_std = self(obs)
+        std = log_std.exp()
+        u = mu + std * torch.randn_like(mu)
+        a = torch.tanh(u)
+        log_prob = (-0.5 * ((u - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return a, log_prob, torch.tanh(mu)
+
+    def mean_action(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0])
+
+
+def bc_loss(actor: Actor, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """Eq. 6: E ||pi(s) - a||^2 with pi(s) the deterministic (mean) action; summed over action dims."""
+    return ((actor.mean_action(obs) - act) ** 2).sum(-1).mean()
+
+
+def critic_target(reward: torch.Tensor, not_done: torch.Tensor, next_q: torch.Tensor,
+                  next_log_prob: torch.Tensor, alpha: torch.Tensor | float, discount: float) -> torch.Tensor:
+    """Soft Bellman target with clipped double-Q. next_q: (2, B) target-critic values at (s', a')."""
+    soft_v = next_q.min(0).values - alpha * next_log_prob
+    return reward + discount * not_done * soft_v
+
+
+class SAC:
+    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig, device: torch.device):
+        self.cfg = cfg
+        self.device = device
+        self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.layers, cfg.log_std_min, cfg.log_std_max).to(device)
+        self.critic = TwinCritic(obs_dim, act_dim, cfg.hidden, cfg.layers).to(device)
+        self.critic_target = TwinCritic(obs_dim, act_dim, cfg.hidden, cfg.layers).to(device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.log_alpha = torch.tensor(math.log(cfg.init_temperature), device=device, requires_grad=True)
+        self.target_entropy = -float(act_dim)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.updates = 0
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.exp()
+
+    def _autocast(self):
+        if self.cfg.bf16:
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    @torch.no_grad()
+    def act(self, obs, deterministic: bool = False):
+        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+        a = self.actor.mean_action(o) if deterministic else self.actor.sample(o)[0]
+        return a.squeeze(0).cpu().numpy()
+
+    def update(self, critic_batch: dict[str, torch.Tensor], actor_obs: torch.Tensor,
+               bc_obs: torch.Tensor | None = None, bc_act: torch.Tensor | None = None,
+               lambda_bc: float = 0.0) -> dict[str, float]:
+        """One SAC(+BC) step. The critic trains on critic_batch, the actor's SAC term on actor_obs,
+        its BC term on (bc_obs, bc_act)."""
+        cfg = self.cfg
+        info: dict[str, float] = {}
+        with self._autocast():
+            with torch.no_grad():
+                next_a, next_logp, _ = self.actor.sample(critic_batch["next_obs"])
+                next_q = self.critic_target(critic_batch["next_obs"], next_a).float()
+                target = critic_target(critic_batch["reward"], critic_batch["not_done"], next_q,
+                                       next_logp.float(), self.alpha.detach(), cfg.discount)
+            q = self.critic(critic_batch["obs"], critic_batch["act"]).float()
+            critic_loss = ((q - target.unsqueeze(0)) ** 2).mean(1).sum()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        info["critic_loss"] = float(critic_loss)
+
+        if self.updates % cfg.actor_update_every == 0:
+            with self._autocast():
+                a, logp, _ = self.actor.sample(actor_obs)
+                logp = logp.float()
+                q_pi = self.critic(actor_obs, a).float().min(0).values
+                actor_loss = (self.alpha.detach() * logp - q_pi).mean()
+                total = actor_loss
+                if bc_obs is not None and lambda_bc > 0 and len(bc_obs) > 0:
+                    l_bc = bc_loss(self.actor, bc_obs, bc_act).float()
+                    total = actor_loss + lambda_bc * l_bc
+                    info["bc_loss"] = float(l_bc)
+            self.actor_opt.zero_grad(set_to_none=True)
+            total.backward()
+            self.actor_opt.step()
+            alpha_loss = (self.alpha * (-logp.detach() - self.target_entropy)).mean()
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
+            info.update(actor_loss=float(actor_loss), alpha=float(self.alpha), entropy=float(-logp.mean()))
+
+        if self.updates % cfg.target_update_every == 0:
+            with torch.no_grad():
+                for p, tp in zip(self.critic.parameters(), self.critic_target.parameters(), strict=True):
+                    tp.lerp_(p, cfg.tau)
+        self.updates += 1
+        return info
+
+    def pretrain_bc(self, obs: torch.Tensor, act: torch.Tensor, steps: int, lr: float, batch: int,
+                    generator: torch.Generator | None = None, progress=None) -> list[float]:
+        """Behaviour-cloning pretraining of the actor's mean action on the demos (replaces PEBBLE's
+        unsupervised phase)."""
+        opt = torch.optim.Adam(self.actor.parameters(), lr=lr)
+        losses = []
+        for _ in range(steps):
+            i = torch.randint(0, len(obs), (min(batch, len(obs)),), generator=generator, device=obs.device)
+            loss = bc_loss(self.actor, obs[i], act[i])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+            if progress is not None:
+                progress(1, loss=losses[-1])
+        return losses
+
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
+                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+                "alpha_opt": self.alpha_opt.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.actor.load_state_dict(s["actor"])
+        self.critic.load_state_dict(s["critic"])
+        self.critic_target.load_state_dict(s["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(s["log_alpha"])
+        self.actor_opt.load_state_dict(s["actor_opt"])
+        self.critic_opt.load_state_dict(s["critic_opt"])
+        self.alpha_opt.load_state_dict(s["alpha_opt"])
+        self.updates = s["updates"]
