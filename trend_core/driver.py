@@ -123,7 +123,7 @@ class Trainer:
         rec = SegmentRecorder(cfg.reward.segment_length, record_physics=False)
         obs = self.env.reset()
         rec.start(obs, t0=0)
-        ep_ret, ep_succ, t, done = 0.0, False, 0, False
+        ep_ret, ep_succ, t, done, act_sum = 0.0, False, 0, False, 0.0
         while not done:
             if lrn.env_steps < cfg.sac.seed_steps and self.random_seed_actions:
                 action = self.rng.uniform(-1, 1, self.env.act_dim).astype(np.float32)
@@ -132,6 +132,7 @@ class Trainer:
             if on_step is not None:
                 on_step(action)
             obs, r, s, done = self.env.step(action)
+            act_sum += float(np.sum(action))
             t += 1
             ep_ret += r
             ep_succ |= s
@@ -148,7 +149,8 @@ class Trainer:
                     self.run.log("reward", env_steps=lrn.env_steps, round=lrn.reward_rounds,
                                  **reward_round(lrn, self.teacher))
         self.episode += 1
-        return {"episode_return": ep_ret, "episode_success": float(ep_succ)}
+        # action_sum fingerprints the episode's actions: equal runs give equal sums.
+        return {"episode_return": ep_ret, "episode_success": float(ep_succ), "action_sum": act_sum}
 
     def evaluate(self) -> dict[str, float]:
         res = evaluate(self.learner, self.eval_env, self.cfg.train.eval_episodes)
@@ -172,9 +174,7 @@ class Trainer:
             last_eval = self.evaluate()
             total = 0
         while lrn.env_steps < total:
-            if lrn.env_steps >= self.next_eval_at:
-                last_eval = self.evaluate()
-                self.next_eval_at += cfg.train.eval_every
+            last_eval = self._scheduled_eval() or last_eval
             before = lrn.env_steps
             ep = self.run_episode(on_step)
             self.run.log("train", env_steps=lrn.env_steps, episode=self.episode, updates=lrn.sac.updates,
@@ -185,14 +185,22 @@ class Trainer:
             if lrn.env_steps >= self.next_ckpt_at:
                 self.checkpoint()
                 self.next_ckpt_at += cfg.train.checkpoint_every
-        evaluated = self.run.read_metrics("eval")
-        if cfg.train.online and (not evaluated or evaluated[-1]["env_steps"] != lrn.env_steps):
-            last_eval = self.evaluate()  # the final policy is always evaluated
+        if cfg.train.online:
+            last_eval = self._scheduled_eval() or last_eval
+            evaluated = self.run.read_metrics("eval")
+            if not evaluated or evaluated[-1]["env_steps"] != lrn.env_steps:
+                last_eval = self.evaluate()  # the final policy is always evaluated, even off schedule
         path = self.checkpoint()
         if bar is not None:
             bar.close()
         return {"env_steps": lrn.env_steps, "updates": lrn.sac.updates, "labels": len(lrn.prefs),
                 "checkpoint": str(path), **last_eval}
+
+    def _scheduled_eval(self) -> dict[str, float] | None:
+        if self.learner.env_steps < self.next_eval_at:
+            return None
+        self.next_eval_at += self.cfg.train.eval_every
+        return self.evaluate()
 
     def _pretrain(self) -> list[float]:
         steps = self.cfg.bc.pretrain_steps if self.learner.demos is not None else 0

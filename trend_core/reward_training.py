@@ -125,7 +125,7 @@ class RewardTrainer:
                 loss.backward()
                 self.opts[k].step()
 
-                loss_sum += float(loss) * len(idx)
+                loss_sum += loss.item() * len(idx)
                 decided = y != 0.5
                 correct += int(((own.detach()[:, 1] > own.detach()[:, 0]).float() == y)[decided].sum())
                 total += int(decided.sum())

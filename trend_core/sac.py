@@ -140,7 +140,7 @@ class SAC:
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
-        info["critic_loss"] = float(critic_loss)
+        info["critic_loss"] = critic_loss.item()
 
         if self.updates % cfg.actor_update_every == 0:
             with self._autocast():
@@ -152,7 +152,7 @@ class SAC:
                 if bc_obs is not None and lambda_bc > 0 and len(bc_obs) > 0:
                     l_bc = bc_loss(self.actor, bc_obs, bc_act).float()
                     total = actor_loss + lambda_bc * l_bc
-                    info["bc_loss"] = float(l_bc)
+                    info["bc_loss"] = l_bc.item()
             self.actor_opt.zero_grad(set_to_none=True)
             total.backward()
             self.actor_opt.step()
@@ -160,7 +160,7 @@ class SAC:
             self.alpha_opt.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_opt.step()
-            info.update(actor_loss=float(actor_loss), alpha=float(self.alpha), entropy=float(-logp.mean()))
+            info.update(actor_loss=actor_loss.item(), alpha=self.alpha.item(), entropy=-logp.mean().item())
 
         if self.updates % cfg.target_update_every == 0:
             with torch.no_grad():
@@ -181,7 +181,7 @@ class SAC:
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             if progress is not None:
                 progress(1, loss=losses[-1])
         return losses

@@ -1,0 +1,69 @@
+"""Meta-World factory: fresh seeded positions, and re-rendering from captured physics state."""
+
+import numpy as np
+import pytest
+
+from trend_core.envs import TASK_NAMES, FrameRenderer, MetaWorldEnv, restore
+
+
+def _goal_positions(env: MetaWorldEnv, n: int) -> list[np.ndarray]:
+    return [env.reset()[36:39].copy() for _ in range(n)]
+
+
+def test_each_reset_draws_fresh_positions_and_seeds_reproduce_them():
+    a = _goal_positions(MetaWorldEnv("button-press-v3", seed=3), 4)
+    b = _goal_positions(MetaWorldEnv("button-press-v3", seed=3), 4)
+    c = _goal_positions(MetaWorldEnv("button-press-v3", seed=4), 4)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert len({tuple(np.round(x, 6)) for x in a}) == 4  # no repeats across resets
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_episode_is_500_steps_and_ends_by_truncation():
+    env = MetaWorldEnv("drawer-open-v3", seed=0)
+    env.reset()
+    steps, done = 0, False
+    while not done:
+        _, r, s, done = env.step(np.zeros(4))
+        steps += 1
+        assert 0.0 <= r <= 10.0
+    assert steps == 500
+
+
+def test_unknown_task_is_rejected_with_the_choices():
+    with pytest.raises(ValueError, match="button-press-v3"):
+        MetaWorldEnv("reach-v3", seed=0)
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_frame_rerendered_from_captured_state_matches_the_live_frame(task):
+    live = MetaWorldEnv(task, seed=11)
+    live.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(25):
+        live.step(rng.uniform(-1, 1, 4))
+    state, placement = live.capture(), live.placement()
+    r_live = FrameRenderer(live, 96, 96)
+    frame_live = r_live.render()
+
+    other = MetaWorldEnv(task, seed=999)  # different seed: different object placement
+    other.reset()
+    r_other = FrameRenderer(other, 96, 96)
+    assert not np.array_equal(r_other.render(), frame_live)
+    restore(other, placement, state)
+    frame_again = r_other.render()
+    assert frame_again.shape == (96, 96, 3) and frame_again.dtype == np.uint8
+    assert np.array_equal(frame_again, frame_live)
+    r_live.close()
+    r_other.close()
+
+
+def test_frames_are_upright():
+    env = MetaWorldEnv("button-press-v3", seed=0)
+    env.reset()
+    r = FrameRenderer(env, 64, 64, camera="corner")
+    frame = r.render().astype(float)
+    r.close()
+    # The corner camera looks down on the table: the bright table fills the lower half, the dark
+    # background the upper half. Upside-down frames invert that.
+    assert frame[32:].mean() > frame[:32].mean()

@@ -1,0 +1,108 @@
+"""``trend train`` end to end on tiny settings, and exact resumption from a checkpoint."""
+
+import json
+import shutil
+
+import pytest
+
+from services.cli import main
+from trend_core.config import load_config
+from trend_core.driver import Trainer
+from trend_core.runfolder import RunFolder
+
+TINY = {
+    "env": {"episode_length": 100},
+    "reward": {"hidden": 32, "num_interact": 200, "reward_batch": 20, "max_feedback": 200,
+               "segment_length": 20, "epochs": 3},
+    "sac": {"batch_size": 32, "hidden": 32, "seed_steps": 100},
+    "bc": {"pretrain_steps": 30},
+    "train": {"total_steps": 400, "eval_every": 200, "eval_episodes": 1, "checkpoint_every": 200,
+              "torch_threads": 1},
+}
+
+
+def _cfg(**train):
+    over = json.loads(json.dumps(TINY))
+    over["train"].update(train)
+    return load_config(environ={}, overrides=over)
+
+
+def test_trend_train_cli_finishes_and_writes_metrics_and_a_checkpoint(tmp_path, capsys):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text("""
+[env]
+episode_length = 100
+[reward]
+hidden = 32
+num_interact = 200
+reward_batch = 20
+segment_length = 20
+epochs = 2
+[sac]
+batch_size = 32
+hidden = 32
+seed_steps = 100
+[bc]
+pretrain_steps = 20
+[train]
+eval_every = 200
+eval_episodes = 1
+checkpoint_every = 200
+""")
+    run = tmp_path / "run"
+    assert main(["train", "-c", str(cfg), "--run-dir", str(run), "--steps", "300", "--no-progress"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["env_steps"] == 300 and summary["labels"] == 40 and summary["updates"] == 200
+    folder = RunFolder(run)
+    kinds = {r["kind"] for r in folder.read_metrics()}
+    assert {"bc_pretrain", "eval", "reward", "train"} <= kinds
+    rounds = folder.read_metrics("reward")
+    assert all(0 <= r["clean_ratio"] <= 1 for r in rounds)
+    assert folder.latest_checkpoint() is not None
+    assert (run / "eval.csv").read_text().startswith("env_steps,success_rate,mean_return")
+    assert json.loads((run / "config.json").read_text())["reward"]["num_interact"] == 200
+
+
+@pytest.mark.slow
+def test_restored_checkpoint_continues_with_identical_actions_and_losses(tmp_path):
+    straight = Trainer(_cfg(), tmp_path / "straight", progress=False)
+    straight.train()
+    straight.close()
+
+    # A second run stopped at 200 steps, then resumed in a fresh Trainer up to 400.
+    half = Trainer(_cfg(total_steps=200), tmp_path / "resumed", progress=False)
+    half.train()
+    half.close()
+    ckpts = sorted((tmp_path / "resumed" / "checkpoints").glob("*.pt"))
+    assert ckpts[-1].name == "ckpt_000000200.pt"
+    resumed = Trainer(_cfg(), tmp_path / "resumed", progress=False)
+    resumed.train(resume=True)
+    resumed.close()
+
+    def after(run, kind):
+        return [{k: v for k, v in r.items() if k != "time"}
+                for r in RunFolder(tmp_path / run).read_metrics(kind) if r["env_steps"] > 200]
+
+    for kind in ("train", "reward", "eval"):
+        a, b = after("straight", kind), after("resumed", kind)
+        assert a and a == b, kind
+    assert any("critic_loss" in r for r in after("straight", "train"))
+
+
+def test_resume_keeps_every_label(tmp_path):
+    t = Trainer(_cfg(total_steps=300), tmp_path / "r", progress=False)
+    t.train()
+    labels = len(t.learner.prefs)
+    t.close()
+    back = Trainer(_cfg(total_steps=300), tmp_path / "r", progress=False)
+    assert back.resume()
+    assert len(back.learner.prefs) == labels > 0
+    back.close()
+
+
+def test_fresh_run_clears_an_old_one(tmp_path):
+    run = tmp_path / "r"
+    Trainer(_cfg(total_steps=200), run, progress=False).train()
+    shutil.copy(run / "metrics.jsonl", tmp_path / "old.jsonl")
+    Trainer(_cfg(total_steps=200), run, progress=False).train(resume=False)
+    assert len(RunFolder(run).read_metrics("bc_pretrain")) == 1
