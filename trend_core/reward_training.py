@@ -69,6 +69,7 @@ class RewardTrainer:
         self.selector = Selector(cfg)
         self.opts = [torch.optim.Adam(m.parameters(), lr=cfg.lr) for m in ensemble.members]
         self.rng = np.random.default_rng(seed)
+        self.epochs_done = 0
 
     def _autocast(self):
         if self.cfg.bf16:
@@ -82,7 +83,10 @@ class RewardTrainer:
         self.selector.start_round()
         stats = RoundStats()
         for epoch in range(epochs):
-            ep = self.train_epoch(data, epoch)
+            # The selector's warm-up counts epochs over the whole run, not per round: only a
+            # model that has not yet learned anything should train on every pair.
+            ep = self.train_epoch(data, self.epochs_done)
+            self.epochs_done += 1
             stats.epochs = epoch + 1
             stats.train_acc, stats.loss, stats.selected_frac = ep["acc"], ep["loss"], ep["selected_frac"]
             stats.epoch_clean_ratio.append(ep["clean_ratio"])
@@ -154,6 +158,7 @@ class RewardTrainer:
 
     def state_dict(self) -> dict:
         return {"opts": [o.state_dict() for o in self.opts], "rng": self.rng.bit_generator.state,
+                "epochs_done": self.epochs_done,
                 "selector": {"rounds": self.selector.rounds, "kl_max": self.selector._kl_max,
                              "kl_var": self.selector._kl_var}}
 
@@ -161,6 +166,7 @@ class RewardTrainer:
         for o, so in zip(self.opts, s["opts"], strict=True):
             o.load_state_dict(so)
         self.rng.bit_generator.state = s["rng"]
+        self.epochs_done = s["epochs_done"]
         self.selector.rounds = s["selector"]["rounds"]
         self.selector._kl_max = s["selector"]["kl_max"]
         self.selector._kl_var = s["selector"]["kl_var"]

@@ -1,0 +1,227 @@
+"""Offline label-denoising benchmark (the paper's Figure 5, right).
+
+A fixed pool of Hammer segments from expert, noisy-expert and random rollouts; pairs labelled by
+the scripted teacher at eps in {0.2, 0.3, 0.4}; each selector trained on identical data and seeds
+for the same fixed number of epochs (no early stop). Reports, per selector and eps:
+
+  clean_ratio  share of the (model, pair) slots actually trained on whose target is correct
+  heldout_acc  ensemble accuracy on held-out pairs with their true (noise-free) preference
+
+The baseline is ``none`` (PEBBLE: no selection), trained in the same run.
+
+    python bench/denoise.py --quick         # < 1 minute
+    python bench/denoise.py                 # the full protocol (see README)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from trend_core.config import RewardConfig, TeacherConfig  # noqa: E402
+from trend_core.demos import rollout_expert  # noqa: E402
+from trend_core.envs import MetaWorldEnv  # noqa: E402
+from trend_core.reward import RewardEnsemble  # noqa: E402
+from trend_core.reward_training import PreferenceDataset, RewardTrainer  # noqa: E402
+from trend_core.teacher import ScriptedTeacher, rational_label  # noqa: E402
+
+# Selector variants: the paper's four, and the options beyond the paper (same keys as the config).
+VARIANTS: dict[str, dict] = {
+    "none": {"selector": "none"},
+    "self": {"selector": "self"},
+    "tri": {"selector": "tri"},
+    "rime": {"selector": "rime"},
+    "tri+warmup": {"selector": "tri", "warmup_epochs": 5},
+    "tri+auto": {"selector": "tri", "gamma_auto": True, "warmup_epochs": 2},
+    "tri+agree": {"selector": "tri", "agree": True},
+    "tri+flip": {"selector": "tri", "flip_confident": 0.9, "warmup_epochs": 2},
+    "tri+auto+flip": {"selector": "tri", "gamma_auto": True, "flip_confident": 0.9, "warmup_epochs": 2},
+}
+
+
+def random_rollout(env: MetaWorldEnv, rng: np.random.Generator):
+    obs = env.reset()
+    obs_l, act_l, rew_l, done = [obs], [], [], False
+    while not done:
+        a = rng.uniform(-1, 1, env.act_dim).astype(np.float32)
+        obs, r, _, done = env.step(a)
+        obs_l.append(obs)
+        act_l.append(a)
+        rew_l.append(r)
+    return np.stack(obs_l), np.stack(act_l), np.asarray(rew_l, np.float32)
+
+
+def build_pool(task: str, episodes_per_kind: int, seg_len: int, seed: int) -> dict[str, np.ndarray]:
+    """Segments (obs, act, true rewards) from expert, noisy-expert (sigma 0.5, 1.0) and random play;
+    ``episode`` tells which rollout each segment came from (for the held-out split)."""
+    rng = np.random.default_rng(seed)
+    env = MetaWorldEnv(task, seed)
+    obs_s, act_s, rew_s, kind_s, ep_s = [], [], [], [], []
+    episode = 0
+    kinds = [("expert", 0.0), ("noisy0.5", 0.5), ("noisy1.0", 1.0), ("random", None)]
+    for ki, (_name, noise) in enumerate(kinds):
+        for _ in range(episodes_per_kind):
+            if noise is None:
+                obs, act, rew = random_rollout(env, rng)
+            else:
+                obs, act, rew, _ = rollout_expert(task, seed, noise=noise, rng=rng, env=env)
+            for t0 in range(0, len(act) - seg_len + 1, seg_len):
+                obs_s.append(obs[t0:t0 + seg_len])
+                act_s.append(act[t0:t0 + seg_len])
+                rew_s.append(rew[t0:t0 + seg_len])
+                kind_s.append(ki)
+                ep_s.append(episode)
+            episode += 1
+    env.close()
+    return {"obs": np.stack(obs_s).astype(np.float32), "act": np.stack(act_s).astype(np.float32),
+            "rew": np.stack(rew_s).astype(np.float32), "kind": np.asarray(kind_s), "episode": np.asarray(ep_s)}
+
+
+def make_pairs(pool: dict[str, np.ndarray], candidates: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n pairs of distinct segments (indices drawn from ``candidates``) with a strict true preference."""
+    out = []
+    ret = pool["rew"].sum(1)
+    while len(out) < n:
+        a, b = candidates[rng.integers(0, len(candidates), 2)]
+        if a != b and ret[a] != ret[b]:
+            out.append((a, b))
+    return np.asarray(out)
+
+
+def gather(pool, pairs):
+    obs = np.stack([pool["obs"][pairs[:, 0]], pool["obs"][pairs[:, 1]]], 1)
+    act = np.stack([pool["act"][pairs[:, 0]], pool["act"][pairs[:, 1]]], 1)
+    return obs, act
+
+
+def run_one(variant: dict, pool, train_pairs, y, y_true, held, held_y, epochs: int, hidden: int,
+            seed: int, bf16: bool) -> dict[str, float]:
+    cfg = RewardConfig(hidden=hidden, epochs=epochs, early_stop_acc=1.0, bf16=bf16, **variant)
+    torch.manual_seed(seed)
+    ens = RewardEnsemble(pool["obs"].shape[-1], pool["act"].shape[-1], cfg.ensemble_size, cfg.hidden,
+                         cfg.layers, seed)
+    trainer = RewardTrainer(ens, cfg, torch.device("cpu"), seed)
+    obs, act = gather(pool, train_pairs)
+    data = PreferenceDataset(obs.shape[-1], act.shape[-1], obs.shape[2], len(y))
+    data.add(obs, act, y, y_true)
+    stats = trainer.train_round(data, epochs=epochs, early_stop_acc=1.0)
+    ho, ha = gather(pool, held)
+    return {"clean_ratio": stats.clean_ratio, "heldout_acc": trainer.accuracy(ho, ha, held_y),
+            "selected_frac": stats.selected_frac}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="small version, under a minute")
+    p.add_argument("--task", default="hammer-v3")
+    p.add_argument("--pairs", type=int, default=3000)
+    p.add_argument("--heldout", type=int, default=2000)
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--hidden", type=int, default=256)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--episodes-per-kind", type=int, default=15)
+    p.add_argument("--eps", type=float, nargs="+", default=[0.2, 0.3, 0.4])
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    p.add_argument("--plot", default="bench/results/denoise.png")
+    p.add_argument("--threads", type=int, default=0)
+    args = p.parse_args(argv)
+    if args.quick:
+        args.pairs, args.heldout, args.epochs, args.hidden, args.seeds, args.episodes_per_kind = \
+            500, 500, 6, 64, 1, 4
+        args.variants = [v for v in args.variants if v in ("none", "self", "tri", "rime", "tri+auto+flip")]
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    t0 = time.time()
+    pool = build_pool(args.task, args.episodes_per_kind, 50, seed=123)
+    print(f"pool: {len(pool['rew'])} segments of 50 steps from {4 * args.episodes_per_kind} episodes "
+          f"({time.time() - t0:.1f}s)", file=sys.stderr)
+    rng = np.random.default_rng(0)
+    # Held-out pairs come from rollouts never seen in training (every 4th episode of each kind).
+    held_mask = pool["episode"] % 4 == 3
+    train_pairs = make_pairs(pool, np.flatnonzero(~held_mask), args.pairs, rng)
+    held = make_pairs(pool, np.flatnonzero(held_mask), args.heldout, rng)
+    ret = pool["rew"].sum(1)
+    y_true = rational_label(ret[train_pairs[:, 0]], ret[train_pairs[:, 1]])
+    held_y = rational_label(ret[held[:, 0]], ret[held[:, 1]])
+
+    raw: dict[str, dict[str, list[dict]]] = {v: {} for v in args.variants}
+    for eps in args.eps:
+        for seed in range(args.seeds):
+            teacher = ScriptedTeacher(TeacherConfig(eps=eps), np.random.default_rng([seed, int(eps * 100)]))
+            labels = teacher.label(pool["rew"][train_pairs[:, 0]], pool["rew"][train_pairs[:, 1]])
+            for v in args.variants:
+                t = time.time()
+                r = run_one(VARIANTS[v], pool, train_pairs, labels.y, y_true, held, held_y, args.epochs,
+                            args.hidden, seed, not args.fp32)
+                raw[v].setdefault(f"{eps:g}", []).append(r)
+                print(f"eps={eps:g} seed={seed} {v:14s} clean={r['clean_ratio']:.3f} "
+                      f"heldout={r['heldout_acc']:.3f} kept={r['selected_frac']:.2f} ({time.time() - t:.1f}s)",
+                      file=sys.stderr)
+    summary = {v: {e: {"clean_ratio": float(np.mean([r["clean_ratio"] for r in rs])),
+                       "clean_ratio_std": float(np.std([r["clean_ratio"] for r in rs])),
+                       "heldout_acc": float(np.mean([r["heldout_acc"] for r in rs])),
+                       "heldout_acc_std": float(np.std([r["heldout_acc"] for r in rs]))}
+                   for e, rs in per_eps.items()} for v, per_eps in raw.items()}
+    print_table(summary, args)
+    if args.plot:
+        plot(summary, args.plot)
+    top = f"{max(args.eps):g}"
+    out = {**summary, "settings": {"task": args.task, "pairs": args.pairs, "heldout": args.heldout,
+                                  "epochs": args.epochs, "hidden": args.hidden, "seeds": args.seeds,
+                                  "bf16": not args.fp32, "quick": args.quick}}
+    if "tri" in summary and "none" in summary:
+        # ratio: tri's clean-label ratio over the no-selection baseline's at the highest noise.
+        out["ratio"] = summary["tri"][top]["clean_ratio"] / summary["none"][top]["clean_ratio"]
+    print(json.dumps(out))
+    return out
+
+
+def print_table(summary: dict, args) -> None:
+    eps_keys = [f"{e:g}" for e in args.eps]
+    print(f"\nclean-label ratio / held-out accuracy ({args.pairs} pairs, {args.epochs} epochs, "
+          f"{args.seeds} seeds, hidden {args.hidden})", file=sys.stderr)
+    print("variant         " + "".join(f"  eps={e:<12s}" for e in eps_keys), file=sys.stderr)
+    for v, per in summary.items():
+        cells = "".join(f"  {per[e]['clean_ratio']:.3f}/{per[e]['heldout_acc']:.3f}  " for e in eps_keys)
+        print(f"{v:16s}{cells}", file=sys.stderr)
+
+
+def plot(summary: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for v, per in summary.items():
+        eps = sorted(per, key=float)
+        xs = [float(e) * 100 for e in eps]
+        for ax, key in zip(axes, ("clean_ratio", "heldout_acc"), strict=True):
+            m = np.array([per[e][key] for e in eps]) * 100
+            s = np.array([per[e][key + "_std"] for e in eps]) * 100
+            style = {"lw": 2.5} if v in ("tri", "none") else {"lw": 1.2, "ls": "--"}
+            ax.plot(xs, m, marker="o", label=v, **style)
+            ax.fill_between(xs, m - s, m + s, alpha=0.15)
+    axes[0].set_title("Clean label ratio of trained-on pairs (Hammer)")
+    axes[1].set_title("Held-out preference accuracy")
+    for ax in axes:
+        ax.set_xlabel("label noise eps (%)")
+        ax.set_ylabel("%")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    main()
