@@ -9,7 +9,8 @@ from pathlib import Path
 
 
 def _config(args: argparse.Namespace):
-    from trend_core.config import ConfigError, load_config
+    from services.config import load_service_config
+    from trend_core.config import ConfigError
 
     overrides: dict = {}
     for item in args.set or []:
@@ -23,7 +24,7 @@ def _config(args: argparse.Namespace):
         for p in parts[:-1]:
             node = node.setdefault(p, {})
         node[parts[-1]] = _parse_env_value(raw)
-    return load_config(args.config, overrides=overrides)
+    return load_service_config(args.config, overrides=overrides)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -58,6 +59,62 @@ def cmd_demos(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_dir(args: argparse.Namespace, cfg) -> Path:
+    return Path(args.run_dir or f"runs/{cfg.run}")
+
+
+def cmd_learner(args: argparse.Namespace) -> int:
+    from services.learner.service import LearnerService
+
+    cfg = _config(args)
+    status = LearnerService(cfg, _run_dir(args, cfg), total_steps=args.steps).serve()
+    print(json.dumps({k: status.get(k) for k in ("env_steps", "updates", "labels", "done", "checkpoint")}))
+    return 0
+
+
+def cmd_actor(args: argparse.Namespace) -> int:
+    from services.actor.service import ActorService
+
+    cfg = _config(args)
+    ActorService(cfg).serve(max_episodes=args.episodes)
+    return 0
+
+
+def cmd_labeller(args: argparse.Namespace) -> int:
+    from services.labeller.service import LabellerService
+
+    cfg = _config(args)
+    LabellerService(cfg, _run_dir(args, cfg)).serve()
+    return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from services.router import serve_router
+
+    cfg = _config(args)
+    return serve_router(cfg.bus, args.listen)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from services.launcher import Launcher
+
+    cfg = _config(args)  # validate once here so a bad key stops everything before any process starts
+    run_dir = _run_dir(args, cfg)
+    if args.fresh and run_dir.exists():
+        import shutil
+
+        shutil.rmtree(run_dir)
+    return Launcher(args.config, run_dir, args.actors, args.steps).run(display=not args.no_progress)
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from services.plot import plot_runs
+
+    out = plot_runs([Path(r) for r in args.runs], Path(args.out), group_by=args.group_by)
+    print(json.dumps(out))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trend", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -74,6 +131,38 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--fresh", action="store_true", help="ignore checkpoints in the run folder")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
+
+    up = sub.add_parser("up", help="the embedded default: learner, labeller and actors as local processes")
+    common(up)
+    up.add_argument("--run-dir", help="run folder (default runs/<run>)")
+    up.add_argument("--actors", type=int, default=2, help="explore actors (one eval actor is added)")
+    up.add_argument("--steps", type=int, help="total env steps (overrides train.total_steps)")
+    up.add_argument("--fresh", action="store_true", help="delete the run folder first")
+    up.add_argument("--no-progress", action="store_true", help="no live status line")
+    up.set_defaults(func=cmd_up)
+
+    for name, func, helptext in (("learner", cmd_learner, "the learner service"),
+                                 ("actor", cmd_actor, "one actor (role and id from config/env)"),
+                                 ("labeller", cmd_labeller, "the labeller service")):
+        sp = sub.add_parser(name, help=helptext)
+        common(sp)
+        sp.add_argument("--run-dir", help="run folder (default runs/<run>)")
+        if name == "learner":
+            sp.add_argument("--steps", type=int, help="total env steps")
+        if name == "actor":
+            sp.add_argument("--episodes", type=int, help="stop after this many episodes")
+        sp.set_defaults(func=func)
+
+    r = sub.add_parser("router", help="a Zenoh router (for compose and multi-host deployments)")
+    common(r)
+    r.add_argument("--listen", action="append", help="endpoint to listen on (default tcp/0.0.0.0:7447)")
+    r.set_defaults(func=cmd_router)
+
+    pl = sub.add_parser("plot", help="learning curves and clean-label ratio of one or more runs")
+    pl.add_argument("runs", nargs="+", help="run folders")
+    pl.add_argument("--out", default="plot.png")
+    pl.add_argument("--group-by", default="run", help="config key that names a curve (run, reward.selector, ...)")
+    pl.set_defaults(func=cmd_plot)
 
     d = sub.add_parser("demos", help="record expert demonstrations with Meta-World's scripted policy")
     d.add_argument("--task", default="button-press-v3")

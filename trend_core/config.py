@@ -49,6 +49,8 @@ class RewardConfig(_Section):
     warmup_epochs: int = Field(0, ge=0)  # ramp the keep-rate from 1 to gamma over this many epochs
     gamma_auto: bool = False  # keep-rate = 1 - (noise rate estimated from the peers' disagreement)
     gamma_min: float = Field(0.5, gt=0, le=1)  # floor of the estimated keep-rate
+    keep_threshold: float | None = Field(None, gt=0, lt=1)  # keep a pair iff its peer gives its label
+    # at least this probability (instead of the fixed gamma share): hard, close pairs stay in
     agree: bool = False  # tri: keep a pair only if the peer and the third model both rank it small-loss
     flip_confident: float | None = Field(None, gt=0.5, lt=1)  # flip a pair both others reject this surely
     rime_alpha: float = 0.5  # RIME: tau_lower = -ln(rho) + alpha*rho + beta_t * s
@@ -202,8 +204,12 @@ def load_config(
     path: str | Path | None = None,
     environ: dict[str, str] | None = None,
     overrides: dict[str, Any] | None = None,
+    model: type[TrendConfig] = TrendConfig,
 ) -> TrendConfig:
-    """Load TOML at ``path`` (optional), apply env overrides and explicit ``overrides``."""
+    """Load TOML at ``path`` (optional), apply env overrides and explicit ``overrides``.
+
+    ``model`` lets the services validate their own sections (a subclass of TrendConfig) from the
+    same file."""
     data: dict[str, Any] = {}
     source = "defaults"
     if path is not None:
@@ -222,6 +228,6 @@ def load_config(
     if overrides:
         data = _merge(data, overrides)
     try:
-        return TrendConfig.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as e:
         raise ConfigError(format_validation_error(e, source)) from None

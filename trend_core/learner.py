@@ -143,6 +143,22 @@ class TrendLearner:
             self.feedback_used += len(rows)
         return len(rows)
 
+    def add_recovered_label(self, query_id: int, seg0: Segment, seg1: Segment, y: float) -> bool:
+        """A stored label whose query this learner no longer knows (it was asked after the last
+        checkpoint, before a crash): the label record carries both segments, so nothing is lost."""
+        if query_id in self.labels_seen:
+            return False
+        self.labels_seen.add(query_id)
+        self.pending.pop(query_id, None)
+        if y == NO_PREFERENCE or seg0.length != self.cfg.reward.segment_length or seg1.length != seg0.length:
+            return False
+        obs = np.stack([seg0.obs[:-1], seg1.obs[:-1]])[None]
+        act = np.stack([seg0.actions, seg1.actions])[None]
+        y_true = rational_label(np.array([seg0.true_return]), np.array([seg1.true_return]))
+        self.prefs.add(obs, act, np.array([y], np.float32), y_true)
+        self.feedback_used += 1
+        return True
+
     def abandon_pending(self) -> int:
         """Give up on unanswered queries (labeller timeout); their budget stays spent."""
         n = len(self.pending)

@@ -83,8 +83,12 @@ class Selector:
             return Selection(torch.ones_like(losses, dtype=torch.bool), target)
         if self.name == "rime":
             return self._rime(probs, y, target)
-        rate = self.keep_rate(epoch, losses, probs, y)
-        small = small_loss_mask(losses, rate)  # small[j]: model j's own small-loss pairs
+        if self.cfg.keep_threshold is not None and epoch >= self.cfg.warmup_epochs:
+            # Keep what the model does not confidently contradict: loss < -ln(p_min).
+            small = losses < -math.log(self.cfg.keep_threshold)
+        else:
+            rate = self.keep_rate(epoch, losses, probs, y)
+            small = small_loss_mask(losses, rate)  # small[j]: model j's own small-loss pairs
         if self.name == "self":
             return Selection(small, target)
         # tri: model k trains on the pairs its peer j ranks small-loss.

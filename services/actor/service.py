@@ -1,0 +1,208 @@
+"""The actor service: steps a Meta-World env with the latest policy and publishes segments.
+
+Roles: ``explore`` (stochastic policy, publishes segments, obeys env-step credits) and ``eval``
+(deterministic policy, publishes one EvalReport per episode, no credits). New weights are
+adopted between segments, never inside one, so each segment has one policy version.
+"""
+
+from __future__ import annotations
+
+import io
+import signal
+import time
+
+import numpy as np
+import torch
+
+from services.bus import trend_pb2 as pb
+from services.bus.codec import BadMessage, DropCounter, encode_segment, parse
+from services.bus.keys import Keys
+from services.bus.session import Inbox, open_session
+from services.config import ServiceConfig
+from trend_core.envs import MetaWorldEnv
+from trend_core.sac import Actor as PolicyNet
+from trend_core.segments import SegmentRecorder
+
+
+class ActorService:
+    def __init__(self, cfg: ServiceConfig):
+        self.cfg = cfg
+        ac = cfg.actor
+        self.id, self.role = ac.id, ac.role
+        self.keys = Keys(cfg.run)
+        self.seed = cfg.train.seed * 1000 + ac.seed_offset + (500 if self.role == "eval" else 0)
+        self.env = MetaWorldEnv(cfg.env.task, self.seed, cfg.env.episode_length)
+        sc = cfg.sac
+        torch.set_num_threads(1)  # actors are many and small: one thread each
+        self.policy = PolicyNet(self.env.obs_dim, self.env.act_dim, sc.hidden, sc.layers, sc.log_std_min,
+                                sc.log_std_max)
+        self.version = 0
+        self.policy_env_steps = 0
+        self.have_policy = False
+        self.granted = 0
+        self.sent_steps = 0
+        self.seq = 0
+        self.episode = 0
+        self.drops = DropCounter()
+        self.stop_requested = False
+        self.learner_stop = False
+        self.rng = np.random.default_rng(self.seed)
+        torch.manual_seed(self.seed)
+
+    def request_stop(self, *_a) -> None:
+        self.stop_requested = True
+
+    # ---- bus -----------------------------------------------------------------------------
+    def _open(self) -> None:
+        s = self.session = open_session(self.cfg.bus)
+        self.policy_inbox = Inbox(s, self.keys.policy, self.drops, maxsize=8)
+        self.control_inbox = Inbox(s, self.keys.control, self.drops, maxsize=1000)
+        self.token = s.liveliness().declare_token(self.keys.alive(self.role, self.id))
+        key = self.keys.segment(self.id) if self.role == "explore" else self.keys.eval(self.id)
+        self.pub = s.declare_publisher(key)
+
+    def _fetch_latest_policy(self, wait_s: float) -> None:
+        """A late (or restarted) actor asks the learner's queryable for the newest weights."""
+        deadline = time.time() + wait_s
+        while time.time() < deadline and not self.stop_requested:
+            for r in self.session.get(self.keys.policy, timeout=2.0):
+                if r.ok is not None:
+                    self._adopt(r.ok.payload.to_bytes())
+            if self.have_policy:
+                return
+            self._poll_inboxes()
+            if self.have_policy:
+                return
+            time.sleep(0.2)
+
+    def _adopt(self, payload: bytes) -> None:
+        try:
+            snap = parse(pb.PolicySnapshot, payload)
+            if snap.run != self.cfg.run:
+                raise BadMessage("wrong_run", snap.run)
+            if snap.version <= self.version and self.have_policy:
+                return
+            state = torch.load(io.BytesIO(snap.weights), weights_only=True)  # tensors only: safe
+            self.policy.load_state_dict(state)
+        except BadMessage as e:
+            self.drops.add(f"policy:{e.reason}")
+            return
+        except Exception as e:  # a state dict that does not fit our network
+            self.drops.add(f"policy:bad_weights:{type(e).__name__}")
+            return
+        self.version, self.policy_env_steps, self.have_policy = int(snap.version), int(snap.env_steps), True
+
+    def _poll_inboxes(self) -> None:
+        newest = None
+        for _k, payload in self.policy_inbox.drain():
+            newest = payload
+        if newest is not None:
+            self._adopt(newest)
+        for _k, payload in self.control_inbox.drain():
+            try:
+                c = parse(pb.Control, payload)
+                if c.run != self.cfg.run:
+                    raise BadMessage("wrong_run", c.run)
+            except BadMessage as e:
+                self.drops.add(f"control:{e.reason}")
+                continue
+            if self.id in c.granted_steps:
+                self.granted = int(c.granted_steps[self.id])
+            if c.stop:
+                self.learner_stop = True
+
+    def _wait_for_credit(self, steps: int) -> bool:
+        """Block until the learner grants ``steps`` more env steps; False when stopping."""
+        while self.sent_steps + steps > self.granted:
+            if self.stop_requested or self.learner_stop:
+                return False
+            item = self.control_inbox.get(timeout=0.2)
+            if item is not None:
+                self.control_inbox.q.put(item)  # let _poll_inboxes parse it with the rest
+            self._poll_inboxes()
+        return True
+
+    # ---- acting --------------------------------------------------------------------------
+    @torch.no_grad()
+    def _act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        if not self.have_policy:
+            return self.rng.uniform(-1, 1, self.env.act_dim).astype(np.float32)
+        o = torch.as_tensor(obs).unsqueeze(0)
+        a = self.policy.mean_action(o) if deterministic else self.policy.sample(o)[0]
+        return a.squeeze(0).numpy()
+
+    def serve(self, max_episodes: int | None = None) -> None:
+        self._open()
+        signal.signal(signal.SIGTERM, self.request_stop)
+        signal.signal(signal.SIGINT, self.request_stop)
+        try:
+            self._fetch_latest_policy(self.cfg.actor.policy_wait_s)
+            while not self.stop_requested and not self.learner_stop:
+                if max_episodes is not None and self.episode >= max_episodes:
+                    break
+                if self.role == "explore":
+                    self._explore_episode()
+                else:
+                    self._eval_round()
+        finally:
+            self.token.undeclare()
+            self.session.close()
+
+    def _explore_episode(self) -> None:
+        h = self.cfg.reward.segment_length
+        rec = SegmentRecorder(h, record_physics=self.cfg.actor.record_physics)
+        env = self.env
+        obs = env.reset()
+        rec.start(obs, env, t0=0)
+        t, done = 0, False
+        self._poll_inboxes()
+        if not self._wait_for_credit(min(h, env.max_steps)):
+            return
+        version = self.version
+        while not done:
+            action = self._act(obs, deterministic=False)
+            obs, r, s, done = env.step(action)
+            t += 1
+            rec.record(action, obs, r, s, env)
+            if rec.full or done:
+                seg = rec.emit(self.id, self.episode, version)
+                self.pub.put(encode_segment(seg, self.cfg.run, self.cfg.env.task, self.seq, done).SerializeToString())
+                self.seq += 1
+                self.sent_steps += seg.length
+                if done:
+                    break
+                self._poll_inboxes()  # adopt new weights between segments only
+                version = self.version
+                rec.start(obs, env, t0=t)
+                if not self._wait_for_credit(min(h, env.max_steps - t)):
+                    return
+        self.episode += 1
+
+    def _eval_round(self) -> None:
+        """Evaluate one snapshot for eval_episodes episodes, then wait for a newer one that is at
+        least eval_every env steps further on."""
+        cfg = self.cfg
+        self._poll_inboxes()
+        if not self.have_policy:
+            time.sleep(0.2)
+            return
+        version, env_steps = self.version, self.policy_env_steps
+        for _ in range(cfg.train.eval_episodes):
+            obs, done, ok, ret, n = self.env.reset(), False, False, 0.0, 0
+            while not done:
+                obs, r, s, done = self.env.step(self._act(obs, deterministic=True))
+                ok |= s
+                ret += r
+                n += 1
+            rep = pb.EvalReport(run=cfg.run, actor=self.id, policy_version=version, policy_env_steps=env_steps,
+                                episode_return=ret, success=ok, episode_length=n)
+            self.pub.put(rep.SerializeToString())
+            self.episode += 1
+            if self.stop_requested:
+                return
+        self._last_eval_steps = env_steps
+        while not self.stop_requested and not self.learner_stop:
+            self._poll_inboxes()
+            if self.version > version and self.policy_env_steps >= env_steps + cfg.train.eval_every:
+                return
+            time.sleep(cfg.actor.eval_pause_s or 0.1)

@@ -1,0 +1,1 @@
+"""The bus: Zenoh sessions, key expressions and message codecs."""

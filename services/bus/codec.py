@@ -1,0 +1,159 @@
+"""Codecs between wire messages and numpy / trend_core objects, with validation.
+
+Every decoder raises :class:`BadMessage` with a short machine-readable reason; receivers count
+reasons and drop the message (see :class:`DropCounter`). Nothing malformed reaches trend_core.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter
+
+import numpy as np
+
+from services.bus import trend_pb2 as pb
+from trend_core.segments import Segment, SegmentPhysics
+from trend_core.teacher import NO_PREFERENCE
+
+MAX_ARRAY_BYTES = 16 * 1024 * 1024
+ALLOWED_DTYPES = {"<f4", "<f8", "|b1", "<i4", "<i8", "|u1"}
+
+
+class BadMessage(ValueError):
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+class DropCounter:
+    """Thread-safe count of dropped messages by reason (read by metrics and tests)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._counts: Counter[str] = Counter()
+
+    def add(self, reason: str) -> None:
+        with self._lock:
+            self._counts[reason] += 1
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self._counts.values())
+
+
+# ---- arrays ---------------------------------------------------------------------------------
+def encode_array(a: np.ndarray, out: pb.Array | None = None) -> pb.Array:
+    a = np.ascontiguousarray(a)
+    if a.dtype.byteorder == ">":
+        a = a.astype(a.dtype.newbyteorder("<"))
+    msg = out if out is not None else pb.Array()
+    msg.dtype = a.dtype.str
+    msg.shape[:] = a.shape
+    msg.data = a.tobytes()
+    return msg
+
+
+def decode_array(msg: pb.Array, name: str, dtype: str | None = None, shape: tuple | None = None,
+                 finite: bool = True) -> np.ndarray:
+    """Validate and view an Array. ``shape`` entries of None match any size."""
+    if msg.dtype not in ALLOWED_DTYPES:
+        raise BadMessage("bad_dtype", f"{name}: {msg.dtype!r}")
+    if dtype is not None and msg.dtype != dtype:
+        raise BadMessage("bad_dtype", f"{name}: {msg.dtype!r}, expected {dtype!r}")
+    dt = np.dtype(msg.dtype)
+    shp = tuple(int(s) for s in msg.shape)
+    n = int(np.prod(shp, dtype=np.int64)) if shp else 1
+    if n * dt.itemsize > MAX_ARRAY_BYTES:
+        raise BadMessage("too_large", f"{name}: {n * dt.itemsize} bytes")
+    if len(msg.data) != n * dt.itemsize:
+        raise BadMessage("bad_size", f"{name}: {len(msg.data)} bytes for shape {shp} {msg.dtype}")
+    if shape is not None and (len(shp) != len(shape) or any(e is not None and e != s for e, s in zip(shape, shp,
+                                                                                                         strict=True))):
+        raise BadMessage("bad_shape", f"{name}: {shp}, expected {shape}")
+    arr = np.frombuffer(msg.data, dtype=dt).reshape(shp).copy()  # writable, independent of the message
+    if finite and dt.kind == "f" and not np.isfinite(arr).all():
+        raise BadMessage("non_finite", name)
+    return arr
+
+
+# ---- segments -------------------------------------------------------------------------------
+def encode_segment(seg: Segment, run: str, task: str, seq: int = 0, episode_end: bool = False,
+                   out: pb.Segment | None = None) -> pb.Segment:
+    m = out if out is not None else pb.Segment()
+    m.run, m.actor, m.episode, m.t0 = run, seg.actor, seg.episode, seg.t0
+    m.policy_version, m.task, m.seq, m.episode_end = seg.policy_version, task, seq, episode_end
+    encode_array(seg.obs.astype(np.float32, copy=False), m.obs)
+    encode_array(seg.actions.astype(np.float32, copy=False), m.actions)
+    encode_array(seg.rewards.astype(np.float32, copy=False), m.rewards)
+    encode_array(seg.successes.astype(bool, copy=False), m.successes)
+    encode_array(seg.terminals.astype(bool, copy=False), m.terminals)
+    if seg.physics is not None:
+        p = seg.physics
+        for field in ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos"):
+            encode_array(np.asarray(getattr(p, field), np.float64), getattr(m.physics, field))
+    return m
+
+
+def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim: int | None = None,
+                   seg_len: int | None = None, task: str | None = None) -> Segment:
+    if m.run != run:
+        raise BadMessage("wrong_run", f"{m.run!r}")
+    if task is not None and m.task != task:
+        raise BadMessage("wrong_task", f"{m.task!r}")
+    if not m.actor:
+        raise BadMessage("missing_field", "actor")
+    acts = decode_array(m.actions, "actions", "<f4", (seg_len, act_dim))
+    h = acts.shape[0]
+    if h == 0:
+        raise BadMessage("bad_shape", "empty segment")
+    obs = decode_array(m.obs, "obs", "<f4", (h + 1, obs_dim))
+    rewards = decode_array(m.rewards, "rewards", "<f4", (h,))
+    succ = decode_array(m.successes, "successes", "|b1", (h,))
+    term = decode_array(m.terminals, "terminals", "|b1", (h,))
+    if np.abs(acts).max() > 1.0 + 1e-6:
+        raise BadMessage("out_of_range", "actions outside [-1, 1]")
+    phys = None
+    if m.HasField("physics"):
+        p = m.physics
+        phys = SegmentPhysics(
+            qpos=decode_array(p.qpos, "qpos", "<f8", (h + 1, None)),
+            qvel=decode_array(p.qvel, "qvel", "<f8", (h + 1, None)),
+            mocap_pos=decode_array(p.mocap_pos, "mocap_pos", "<f8", (h + 1, None, 3)),
+            mocap_quat=decode_array(p.mocap_quat, "mocap_quat", "<f8", (h + 1, None, 4)),
+            body_pos=decode_array(p.body_pos, "body_pos", "<f8", (None, 3)),
+            site_pos=decode_array(p.site_pos, "site_pos", "<f8", (None, 3)),
+        )
+    return Segment(obs=obs, actions=acts, rewards=rewards, successes=succ, terminals=term, actor=m.actor,
+                   episode=int(m.episode), t0=int(m.t0), policy_version=int(m.policy_version), physics=phys)
+
+
+def parse(cls, payload: bytes):
+    """Parse protobuf bytes, turning any decode error into BadMessage('undecodable')."""
+    msg = cls()
+    try:
+        msg.ParseFromString(payload)
+    except Exception as e:  # protobuf raises DecodeError and sometimes others on garbage
+        raise BadMessage("undecodable", type(e).__name__) from None
+    return msg
+
+
+# ---- labels ---------------------------------------------------------------------------------
+_CHOICE_TO_Y = {pb.PreferenceLabel.FIRST: 0.0, pb.PreferenceLabel.SECOND: 1.0, pb.PreferenceLabel.EQUAL: 0.5,
+                pb.PreferenceLabel.NO_PREFERENCE: NO_PREFERENCE}
+_Y_TO_CHOICE = {v: k for k, v in _CHOICE_TO_Y.items()}
+
+
+def label_to_y(label: pb.PreferenceLabel) -> float:
+    try:
+        return _CHOICE_TO_Y[label.choice]
+    except KeyError:
+        raise BadMessage("bad_choice", str(label.choice)) from None
+
+
+def y_to_choice(y: float) -> int:
+    return _Y_TO_CHOICE[float(y)]

@@ -1,0 +1,61 @@
+"""The services' sections of the one config file, on top of trend_core's algorithm sections."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, field_validator
+
+from trend_core.config import TrendConfig, _Section, load_config
+
+
+class BusConfig(_Section):
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = Field(default_factory=list)  # e.g. ["tcp/0.0.0.0:7447"]
+    connect: list[str] = Field(default_factory=list)  # e.g. ["tcp/router:7447"]
+    multicast_scouting: bool = False  # off: explicit endpoints, works across Docker networks too
+    zenoh_config: str | None = None  # a full Zenoh JSON5 file (TLS, access control), applied first
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for e in v:
+            if "/" not in e:
+                raise ValueError(f"endpoint {e!r} must look like tcp/HOST:PORT")
+        return v
+
+
+class ActorConfig(_Section):
+    role: Literal["explore", "eval"] = "explore"
+    id: str = Field("actor-0", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    seed_offset: int = 0  # actor seed = train.seed * 1000 + seed_offset (distinct per actor)
+    record_physics: bool = True  # needed by the vlm/human labellers to re-render clips
+    policy_wait_s: float = Field(30.0, gt=0)  # wait this long for a first policy, then act randomly
+    eval_pause_s: float = Field(0.0, ge=0)  # eval actor: pause between episodes
+
+
+class LearnerServiceConfig(_Section):
+    publish_every: int = Field(100, ge=1)  # publish weights every K updates
+    label_timeout_s: float = Field(120.0, gt=0)  # a reward round gives up on missing labels after this
+    checkpoint_every_s: float = Field(120.0, gt=0)
+    credit_slack: int = Field(500, ge=0)  # env steps actors may run ahead of the update ratio
+    status_every_s: float = Field(1.0, gt=0)
+    actor_timeout_s: float = Field(10.0, gt=0)
+
+
+class LabellerConfig(_Section):
+    mode: Literal["scripted", "vlm", "human"] = "scripted"
+    db: str | None = None  # SQLite file; default <run_dir>/labeller/labels.sqlite3
+
+
+class ServiceConfig(TrendConfig):
+    bus: BusConfig = BusConfig()
+    actor: ActorConfig = ActorConfig()
+    learner: LearnerServiceConfig = LearnerServiceConfig()
+    labeller: LabellerConfig = LabellerConfig()
+
+
+def load_service_config(path: str | Path | None = None, environ: dict[str, str] | None = None,
+                        overrides: dict[str, Any] | None = None) -> ServiceConfig:
+    return load_config(path, environ, overrides, model=ServiceConfig)  # type: ignore[return-value]

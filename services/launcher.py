@@ -1,0 +1,160 @@
+"""``trend up``: every service as a local OS process on loopback (the embedded default).
+
+The learner listens on a free loopback port in Zenoh peer mode; labeller and actors connect to
+it (and find each other through Zenoh's gossip). No router, no Docker. Children run in their own
+process groups: Ctrl-C here stops them in order (actors, then labeller, learner last so its final
+checkpoint holds everything), and nothing is left behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Path
+
+
+class Launcher:
+    def __init__(self, config: str | None, run_dir: Path, actors: int, steps: int | None, port: int | None = None,
+                 extra_env: dict[str, str] | None = None, python: str = sys.executable):
+        self.config, self.run_dir, self.n_actors, self.steps = config, Path(run_dir), actors, steps
+        self.port = port or free_port()
+        self.extra_env = extra_env or {}
+        self.python = python
+        self.children: list[Child] = []
+        (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def _base_args(self, command: str) -> list[str]:
+        args = [self.python, "-m", "services.cli", command, "--run-dir", str(self.run_dir)]
+        if self.config:
+            args += ["--config", self.config]
+        return args
+
+    def _env(self, **over: str) -> dict[str, str]:
+        env = dict(os.environ)
+        env.update(self.extra_env)
+        env.setdefault("MUJOCO_GL", "egl")
+        env["PYTHONUNBUFFERED"] = "1"
+        env.update(over)
+        return env
+
+    def spawn(self, name: str, args: list[str], env: dict[str, str]) -> Child:
+        log = self.run_dir / "logs" / f"{name}.log"
+        with open(log, "ab") as f:
+            proc = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                    cwd=Path(__file__).resolve().parents[1])
+        child = Child(name, proc, log)
+        self.children.append(child)
+        return child
+
+    def start_learner(self) -> Child:
+        args = self._base_args("learner")
+        if self.steps is not None:
+            args += ["--steps", str(self.steps)]
+        return self.spawn("learner", args, self._env(TREND_BUS__LISTEN=json.dumps([self.endpoint])))
+
+    def start_labeller(self) -> Child:
+        return self.spawn("labeller", self._base_args("labeller"),
+                          self._env(TREND_BUS__CONNECT=json.dumps([self.endpoint])))
+
+    def start_actor(self, i: int, role: str = "explore") -> Child:
+        ident = f"actor-{i}" if role == "explore" else "eval-0"
+        env = self._env(TREND_BUS__CONNECT=json.dumps([self.endpoint]), TREND_ACTOR__ID=ident,
+                        TREND_ACTOR__ROLE=role, TREND_ACTOR__SEED_OFFSET=str(i + 1))
+        return self.spawn(ident, self._base_args("actor"), env)
+
+    def start_all(self) -> None:
+        self.start_learner()
+        self.start_labeller()
+        for i in range(self.n_actors):
+            self.start_actor(i)
+        self.start_actor(0, role="eval")
+
+    def child(self, name: str) -> Child:
+        return next(c for c in self.children if c.name == name)
+
+    def status(self) -> dict | None:
+        try:
+            return json.loads((self.run_dir / "status.json").read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return None
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Actors first, then labeller, learner last (it writes the final checkpoint)."""
+        order = sorted(self.children, key=lambda c: {"labeller": 1, "learner": 2}.get(c.name, 0))
+        for group in ([c for c in order if c.name not in ("labeller", "learner")],
+                      [c for c in order if c.name == "labeller"], [c for c in order if c.name == "learner"]):
+            for c in group:
+                if c.proc.poll() is None:
+                    c.proc.send_signal(signal.SIGTERM)
+            deadline = time.time() + timeout
+            for c in group:
+                try:
+                    c.proc.wait(max(0.1, deadline - time.time()))
+                except subprocess.TimeoutExpired:
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                    c.proc.wait()
+
+    def run(self, display: bool = True) -> int:
+        """Start everything, show one live status line, stop when the learner is done or on Ctrl-C."""
+        self.start_all()
+        learner = self.child("learner")
+        tty = sys.stdout.isatty()
+        last_print = 0.0
+        rc = 0
+        try:
+            while learner.proc.poll() is None:
+                time.sleep(0.5)
+                dead = [c.name for c in self.children if c.proc.poll() not in (None, 0)]
+                if dead:
+                    print(f"\ntrend up: {', '.join(dead)} exited with an error; logs in {self.run_dir / 'logs'}",
+                          file=sys.stderr)
+                    rc = 1
+                    break
+                st = self.status()
+                if display and st and (tty or time.time() - last_print > 10):
+                    line = format_status(st, self.steps)
+                    print(("\r" + line.ljust(110)) if tty else line, end="" if tty else "\n", flush=True)
+                    last_print = time.time()
+            else:
+                rc = learner.proc.returncode
+        except KeyboardInterrupt:
+            print("\ntrend up: stopping (final checkpoint)...", file=sys.stderr)
+            rc = 130
+        finally:
+            self.stop()
+        st = self.status()
+        if display and st:
+            print(("\n" if tty else "") + format_status(st, self.steps))
+        return rc
+
+
+def format_status(st: dict, steps: int | None) -> str:
+    total = f"/{steps}" if steps else ""
+    succ = st.get("success_rate")
+    succ_s = "-" if succ is None else f"{100 * succ:.0f}%"
+    return (f"env steps {st['env_steps']}{total} | updates {st['updates']} ({st['updates_per_s']}/s) | "
+            f"labels {st['labels']} | rounds {st['reward_rounds']} | policy v{st['policy_version']} | "
+            f"success {succ_s} | actors {len(st['actors'])} | dropped {sum(st['dropped'].values())}")

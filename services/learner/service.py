@@ -1,0 +1,384 @@
+"""The learner service: a thin shell that feeds one ``trend_core`` TrendLearner from the bus.
+
+Loop (single thread; Zenoh callbacks only enqueue):
+  drain segments -> learner.add_segment          drain labels -> learner.add_labels
+  reward round: publish queries, collect labels until all arrive or the timeout, then train
+  SAC updates while updates < ratio * (env steps beyond the seed steps)
+  publish weights every ``publish_every`` updates; publish env-step credits (rate limiter)
+  checkpoint periodically and on shutdown; status file and metrics in the run folder
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.bus import trend_pb2 as pb
+from services.bus.codec import BadMessage, DropCounter, decode_segment, encode_segment, label_to_y, parse
+from services.bus.keys import Keys
+from services.bus.session import Inbox, open_session
+from services.config import ServiceConfig
+from trend_core.driver import load_demos
+from trend_core.envs import MetaWorldEnv
+from trend_core.learner import TrendLearner, resolve_device
+from trend_core.runfolder import RunFolder
+
+
+class LearnerService:
+    def __init__(self, cfg: ServiceConfig, run_dir: str | Path, total_steps: int | None = None):
+        self.cfg = cfg
+        self.keys = Keys(cfg.run)
+        self.run = RunFolder(run_dir)
+        self.total_steps = total_steps if total_steps is not None else cfg.train.total_steps
+        if cfg.train.torch_threads:
+            import torch
+
+            torch.set_num_threads(cfg.train.torch_threads)
+        probe = MetaWorldEnv(cfg.env.task, 0, cfg.env.episode_length)
+        self.obs_dim, self.act_dim = probe.obs_dim, probe.act_dim
+        probe.close()
+        self.learner = TrendLearner(cfg, self.obs_dim, self.act_dim, load_demos(cfg), resolve_device(cfg.train.device))
+        self.drops = DropCounter()
+        self.received: dict[str, int] = {}  # env steps from each actor's current incarnation
+        self.last_seq: dict[str, int] = {}
+        self.live_actors: set[str] = set()
+        self.label_seq = 0  # highest labeller seq seen
+        self.round_deadline: float | None = None
+        self.round_labels = 0
+        self.eval_buffer: dict[int, list[tuple[float, bool, int]]] = {}
+        self.last_publish_update = -1
+        self.stop_requested = False
+        self.done = False
+        self.t_start = time.time()
+        self._ups_window: list[tuple[float, int]] = []
+        self.status: dict = {}
+
+    # ---- lifecycle ---------------------------------------------------------------------
+    def _open(self) -> None:
+        s = self.session = open_session(self.cfg.bus)
+        k = self.keys
+        self.seg_inbox = Inbox(s, k.segments, self.drops, maxsize=20_000)
+        self.label_inbox = Inbox(s, k.label_stream, self.drops)
+        self.eval_inbox = Inbox(s, k.evals, self.drops)
+        self.events: queue.Queue = queue.Queue()
+        self.alive_sub = s.liveliness().declare_subscriber(
+            k.alive_all, lambda sample: self.events.put(("alive", str(sample.key_expr), str(sample.kind))),
+            history=True)
+        self.policy_queries: queue.Queue = queue.Queue()
+        self.policy_queryable = s.declare_queryable(k.policy, self.policy_queries.put)
+        self.policy_pub = s.declare_publisher(k.policy)
+        self.control_pub = s.declare_publisher(k.control)
+        self.query_pub = s.declare_publisher(f"{k.root}/query/**")
+        self.token = s.liveliness().declare_token(k.alive("learner", "learner"))
+        self._snapshot: bytes | None = None
+
+    def _close(self) -> None:
+        for h in (self.seg_inbox, self.label_inbox, self.eval_inbox):
+            h.close()
+        self.token.undeclare()
+        self.session.close()
+
+    def request_stop(self, *_args) -> None:
+        self.stop_requested = True
+
+    def serve(self) -> dict:
+        """Run until total_steps env steps (or a stop request); returns the final status."""
+        self._open()
+        signal.signal(signal.SIGTERM, self.request_stop)
+        signal.signal(signal.SIGINT, self.request_stop)
+        try:
+            resumed = self._resume()
+            if not resumed:
+                self.run.clear()
+                self.run.write_config(self.cfg)
+                losses = self.learner.pretrain_bc()
+                if losses:
+                    self.run.log("bc_pretrain", env_steps=0, steps=len(losses), first_loss=losses[0],
+                                 final_loss=losses[-1])
+            self.learner.next_query_id = max(self.learner.next_query_id, int(time.time() * 1000) << 20)
+            if self.learner.policy_version > 0 or resumed:
+                self._publish_policy()
+            self._loop()
+        finally:
+            path = self.checkpoint()
+            self.control_pub.put(self._control(stop=self.done).SerializeToString())
+            self._write_status(final=True, checkpoint=str(path))
+            self._close()
+        return self.status
+
+    # ---- checkpoint / resume -----------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {"learner": self.learner.state_dict(),
+                "service": {"label_seq": self.label_seq, "received": dict(self.received),
+                            "last_seq": dict(self.last_seq)},
+                "config": self.cfg.model_dump()}
+
+    def checkpoint(self) -> Path:
+        self.last_ckpt = time.time()
+        path = self.run.save_checkpoint(self.state_dict(), self.learner.env_steps, self.cfg.train.checkpoint_keep)
+        self.run.log("checkpoint", env_steps=self.learner.env_steps, path=str(path), labels=len(self.learner.prefs))
+        return path
+
+    def _resume(self) -> bool:
+        self.last_ckpt = time.time()
+        path = self.run.latest_checkpoint()
+        if path is None:
+            return False
+        s = RunFolder.load_checkpoint(path)
+        self.learner.load_state_dict(s["learner"])
+        svc = s["service"]
+        self.label_seq, self.received, self.last_seq = svc["label_seq"], svc["received"], svc["last_seq"]
+        self.run.truncate_metrics_after(self.learner.env_steps)
+        recovered = self._fetch_stored_labels()
+        self.run.log("resume", env_steps=self.learner.env_steps, checkpoint=str(path), labels=len(self.learner.prefs),
+                     recovered_labels=recovered)
+        return True
+
+    def _fetch_stored_labels(self, attempts: int = 20) -> int:
+        """Every label the labeller stored after our checkpoint (it may still be starting)."""
+        for _ in range(attempts):
+            replies = list(self.session.get(f"{self.keys.labels}?since={self.label_seq}", timeout=5.0))
+            oks = [r.ok for r in replies if r.ok is not None]
+            if oks:
+                n = 0
+                for ok in oks:
+                    n += self._on_label_record(ok.payload.to_bytes())
+                return n
+            time.sleep(0.5)
+        return 0
+
+    def _on_label_record(self, payload: bytes) -> int:
+        try:
+            rec = parse(pb.LabelRecord, payload)
+            if not rec.HasField("label"):  # the labeller's "no more" marker
+                return 0
+            lab = rec.label
+            y = label_to_y(lab)
+            self.label_seq = max(self.label_seq, lab.seq)
+            if lab.query_id in self.learner.pending:
+                return self.learner.add_labels({lab.query_id: y})
+            if not rec.HasField("query"):
+                return 0
+            q = rec.query
+            seg0 = decode_segment(q.seg0, self.cfg.run, self.obs_dim, self.act_dim)
+            seg1 = decode_segment(q.seg1, self.cfg.run, self.obs_dim, self.act_dim)
+            return int(self.learner.add_recovered_label(lab.query_id, seg0, seg1, y))
+        except BadMessage as e:
+            self.drops.add(f"label_record:{e.reason}")
+            return 0
+
+    # ---- the loop ----------------------------------------------------------------------
+    def _loop(self) -> None:
+        lc = self.cfg.learner
+        last_control = last_status = 0.0
+        while not self.stop_requested:
+            self._drain_events()
+            self._drain_segments()
+            self._drain_labels()
+            self._drain_evals()
+            self._answer_policy_queries()
+            self._reward_round()
+            did = self._updates(max_updates=20)
+            now = time.time()
+            if now - last_control > 0.05:
+                self.control_pub.put(self._control().SerializeToString())
+                last_control = now
+            if now - last_status > lc.status_every_s:
+                self._write_status()
+                last_status = now
+            if now - self.last_ckpt > lc.checkpoint_every_s:
+                self.checkpoint()
+            if self.learner.env_steps >= self.total_steps and self.round_deadline is None and not self._owed():
+                self.done = True
+                break
+            if not did:
+                time.sleep(0.002)
+
+    def _drain_events(self) -> None:
+        while True:
+            try:
+                _, key, kind = self.events.get_nowait()
+            except queue.Empty:
+                return
+            parsed = self.keys.parse_alive(key)
+            if parsed is None or parsed[0] not in ("explore", "eval", "labeller"):
+                continue
+            role, ident = parsed
+            if "PUT" in kind:
+                if role == "explore":
+                    self.live_actors.add(ident)
+                self.run.log("joined", env_steps=self.learner.env_steps, role=role, id=ident)
+            else:
+                self.live_actors.discard(ident)
+                self.run.log("left", env_steps=self.learner.env_steps, role=role, id=ident)
+
+    def _drain_segments(self) -> None:
+        for _key, payload in self.seg_inbox.drain(200):
+            try:
+                m = parse(pb.Segment, payload)
+                seg = decode_segment(m, self.cfg.run, self.obs_dim, self.act_dim, task=self.cfg.env.task)
+                if seg.length > self.cfg.reward.segment_length:
+                    raise BadMessage("bad_shape", f"segment of {seg.length} steps")
+            except BadMessage as e:
+                self.drops.add(f"segment:{e.reason}")
+                continue
+            a = seg.actor
+            if a in self.last_seq and m.seq <= self.last_seq[a] and m.seq == 0:
+                self.received[a] = 0  # the actor restarted: a new incarnation counts from zero
+            elif a in self.last_seq and m.seq <= self.last_seq[a]:
+                self.drops.add("segment:duplicate")
+                continue
+            self.last_seq[a] = int(m.seq)
+            self.received[a] = self.received.get(a, 0) + seg.length
+            self.live_actors.add(a)
+            seg.policy_version = int(m.policy_version)
+            self.learner.add_segment(seg)
+            self._last_seg_version = seg.policy_version
+
+    def _drain_labels(self) -> None:
+        for _key, payload in self.label_inbox.drain():
+            try:
+                lab = parse(pb.PreferenceLabel, payload)
+                if lab.run != self.cfg.run:
+                    raise BadMessage("wrong_run", lab.run)
+                y = label_to_y(lab)
+            except BadMessage as e:
+                self.drops.add(f"label:{e.reason}")
+                continue
+            self.label_seq = max(self.label_seq, lab.seq)
+            if self.learner.add_labels({lab.query_id: y}) or y < 0:
+                self.round_labels += 1
+
+    def _drain_evals(self) -> None:
+        for _key, payload in self.eval_inbox.drain():
+            try:
+                ev = parse(pb.EvalReport, payload)
+                if ev.run != self.cfg.run:
+                    raise BadMessage("wrong_run", ev.run)
+                if not math.isfinite(ev.episode_return):
+                    raise BadMessage("non_finite", "episode_return")
+            except BadMessage as e:
+                self.drops.add(f"eval:{e.reason}")
+                continue
+            buf = self.eval_buffer.setdefault(int(ev.policy_env_steps), [])
+            buf.append((ev.episode_return, ev.success, int(ev.policy_version)))
+            if len(buf) >= self.cfg.train.eval_episodes:
+                rets = [b[0] for b in buf]
+                succ = [float(b[1]) for b in buf]
+                self.run.log("eval", env_steps=int(ev.policy_env_steps), success_rate=float(np.mean(succ)),
+                             mean_return=float(np.mean(rets)), policy_version=buf[-1][2], episodes=len(buf))
+                self.last_eval = {"env_steps": int(ev.policy_env_steps), "success_rate": float(np.mean(succ))}
+                del self.eval_buffer[int(ev.policy_env_steps)]
+
+    def _answer_policy_queries(self) -> None:
+        while True:
+            try:
+                q = self.policy_queries.get_nowait()
+            except queue.Empty:
+                return
+            if self._snapshot is not None:
+                q.reply(self.keys.policy, self._snapshot)
+            q.drop()
+
+    def _owed(self) -> bool:
+        """Updates still owed to the data already received (keeps the ratio exact at the end)."""
+        return self.learner.ready_to_update() and self.learner.sac.updates < self._target_updates()
+
+    def _target_updates(self) -> int:
+        beyond = max(0, sum(self.received.values()) - self.cfg.sac.seed_steps)
+        return int(self.cfg.sac.updates_per_step * beyond)
+
+    def _updates(self, max_updates: int) -> bool:
+        lrn = self.learner
+        if not lrn.ready_to_update() or self.round_deadline is not None:
+            return False
+        n = 0
+        while n < max_updates and lrn.sac.updates < self._target_updates():
+            self.last_info = lrn.update()
+            n += 1
+            if lrn.sac.updates - max(self.last_publish_update, 0) >= self.cfg.learner.publish_every:
+                lrn.bump_policy_version()
+                self._publish_policy()
+        if n:
+            self._ups_window.append((time.time(), lrn.sac.updates))
+            self._ups_window = self._ups_window[-50:]
+        return n > 0
+
+    def _publish_policy(self) -> None:
+        version, weights = self.learner.policy_weights()
+        snap = pb.PolicySnapshot(run=self.cfg.run, version=version, env_steps=self.learner.env_steps,
+                                 weights=weights, task=self.cfg.env.task)
+        self._snapshot = snap.SerializeToString()
+        self.policy_pub.put(self._snapshot)
+        self.last_publish_update = self.learner.sac.updates
+        self.run.log("policy", env_steps=self.learner.env_steps, version=version, updates=self.learner.sac.updates)
+
+    def _control(self, stop: bool = False) -> pb.Control:
+        """Env-step credits: actors together may hold seed + updates/ratio + slack steps."""
+        cfg = self.cfg
+        total = sum(self.received.values())
+        if self.learner.ready_to_update() or total < cfg.sac.seed_steps:
+            allowed = cfg.sac.seed_steps + int(self.learner.sac.updates / cfg.sac.updates_per_step)
+        else:
+            allowed = cfg.sac.seed_steps  # waiting for the first reward round
+        allowed = min(allowed + cfg.learner.credit_slack, self.total_steps)
+        excess = max(0, allowed - total)
+        actors = sorted(self.live_actors) or sorted(self.received)
+        share = math.ceil(excess / max(1, len(actors)))
+        granted = {a: self.received.get(a, 0) + share for a in actors}
+        return pb.Control(run=cfg.run, granted_steps=granted, stop=stop, learner_env_steps=self.learner.env_steps)
+
+    def _reward_round(self) -> None:
+        lrn = self.learner
+        now = time.time()
+        if self.round_deadline is None:
+            if not lrn.wants_queries():
+                return
+            queries = lrn.make_queries()
+            for q in queries:
+                msg = pb.PreferenceQuery(run=self.cfg.run, id=q.query_id, task=self.cfg.env.task, round=q.round,
+                                         created=now)
+                for seg, field in ((lrn.pool.get(q.seg0), msg.seg0), (lrn.pool.get(q.seg1), msg.seg1)):
+                    encode_segment(seg, self.cfg.run, self.cfg.env.task, out=field)
+                self.session.put(self.keys.query(q.query_id), msg.SerializeToString())
+            self.round_deadline = now + self.cfg.learner.label_timeout_s
+            self.round_started = now
+            self.round_labels = 0
+            return
+        if lrn.pending and now < self.round_deadline:
+            return
+        abandoned = lrn.abandon_pending()
+        self.round_deadline = None
+        labels_new = self.round_labels
+        if len(lrn.prefs) == 0:
+            lrn.skip_round()
+            self.run.log("reward_skipped", env_steps=lrn.env_steps, abandoned=abandoned)
+            return
+        stats = lrn.train_reward()
+        self.run.log("reward", env_steps=lrn.env_steps, round=lrn.reward_rounds, labels_new=labels_new,
+                     abandoned=abandoned, wait_s=now - self.round_started, reward_epochs=stats.epochs,
+                     reward_acc=stats.train_acc, reward_loss=stats.loss, selected_frac=stats.selected_frac,
+                     clean_ratio=stats.clean_ratio, labels_total=len(lrn.prefs))
+
+    # ---- status ------------------------------------------------------------------------
+    def _write_status(self, final: bool = False, **extra) -> None:
+        w = self._ups_window
+        ups = (w[-1][1] - w[0][1]) / (w[-1][0] - w[0][0]) if len(w) > 1 and w[-1][0] > w[0][0] else 0.0
+        lrn = self.learner
+        self.status = {
+            "env_steps": lrn.env_steps, "updates": lrn.sac.updates, "updates_per_s": round(ups, 1),
+            "labels": len(lrn.prefs), "reward_rounds": lrn.reward_rounds, "policy_version": lrn.policy_version,
+            "success_rate": getattr(self, "last_eval", {}).get("success_rate"),
+            "actors": sorted(self.live_actors), "received": dict(self.received), "dropped": self.drops.snapshot(),
+            "label_seq": self.label_seq, "final": final, "done": self.done, "time": time.time(), **extra,
+        }
+        tmp = self.run.path / "status.json.tmp"
+        tmp.write_text(json.dumps(self.status))
+        os.replace(tmp, self.run.path / "status.json")
