@@ -19,6 +19,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM if the launcher dies (even by SIGKILL), so no process is orphaned."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -64,7 +74,7 @@ class Launcher:
         log = self.run_dir / "logs" / f"{name}.log"
         with open(log, "ab") as f:
             proc = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                                    cwd=Path(__file__).resolve().parents[1])
+                                    cwd=Path(__file__).resolve().parents[1], preexec_fn=_die_with_parent)
         child = Child(name, proc, log)
         self.children.append(child)
         return child
@@ -119,6 +129,7 @@ class Launcher:
 
     def run(self, display: bool = True) -> int:
         """Start everything, show one live status line, stop when the learner is done or on Ctrl-C."""
+        signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
         self.start_all()
         learner = self.child("learner")
         tty = sys.stdout.isatty()

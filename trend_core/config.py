@@ -51,6 +51,8 @@ class RewardConfig(_Section):
     gamma_min: float = Field(0.5, gt=0, le=1)  # floor of the estimated keep-rate
     keep_threshold: float | None = Field(None, gt=0, lt=1)  # keep a pair iff its peer gives its label
     # at least this probability (instead of the fixed gamma share): hard, close pairs stay in
+    holdout: bool = False  # tri: each pair is judged by the one model that never trains on it
+    # (pair i belongs to fold i mod K; model k trains on the other folds, selected by their judge)
     agree: bool = False  # tri: keep a pair only if the peer and the third model both rank it small-loss
     flip_confident: float | None = Field(None, gt=0.5, lt=1)  # flip a pair both others reject this surely
     rime_alpha: float = 0.5  # RIME: tau_lower = -ln(rho) + alpha*rho + beta_t * s

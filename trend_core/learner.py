@@ -75,6 +75,7 @@ class TrendLearner:
         self.next_query_id = 0
         self.next_round_at = cfg.sac.seed_steps  # first reward round when seed steps are done
         self.pending: dict[int, Query] = {}
+        self.late: dict[int, Query] = {}  # abandoned by a round's timeout, still welcome
         self.policy_version = 0
         self.last_round: RoundStats | None = None
         self.labels_seen: set[int] = set()
@@ -126,7 +127,7 @@ class TrendLearner:
         pairs entered the preference dataset."""
         rows = []
         for qid, y in labels.items():
-            q = self.pending.pop(qid, None)
+            q = self.pending.pop(qid, None) or self.late.pop(qid, None)
             if q is None or qid in self.labels_seen:
                 continue
             self.labels_seen.add(qid)
@@ -150,6 +151,7 @@ class TrendLearner:
             return False
         self.labels_seen.add(query_id)
         self.pending.pop(query_id, None)
+        self.late.pop(query_id, None)
         if y == NO_PREFERENCE or seg0.length != self.cfg.reward.segment_length or seg1.length != seg0.length:
             return False
         obs = np.stack([seg0.obs[:-1], seg1.obs[:-1]])[None]
@@ -160,8 +162,10 @@ class TrendLearner:
         return True
 
     def abandon_pending(self) -> int:
-        """Give up on unanswered queries (labeller timeout); their budget stays spent."""
+        """Stop waiting for unanswered queries (labeller timeout); their budget stays spent. A label
+        that still arrives later is accepted (see ``late``)."""
         n = len(self.pending)
+        self.late.update(self.pending)
         self.pending.clear()
         return n
 
@@ -241,7 +245,7 @@ class TrendLearner:
             "counters": {k: getattr(self, k) for k in (
                 "env_steps", "reward_rounds", "feedback_used", "queries_asked", "next_query_id",
                 "next_round_at", "policy_version")},
-            "pending": dict(self.pending), "labels_seen": sorted(self.labels_seen),
+            "pending": dict(self.pending), "late": dict(self.late), "labels_seen": sorted(self.labels_seen),
         }
 
     def load_state_dict(self, s: dict) -> None:
@@ -256,4 +260,5 @@ class TrendLearner:
         for k, v in s["counters"].items():
             setattr(self, k, v)
         self.pending = dict(s["pending"])
+        self.late = dict(s["late"])
         self.labels_seen = set(s["labels_seen"])

@@ -121,7 +121,8 @@ class RewardTrainer:
                 rets_t = torch.stack(rets)  # (K, B, 2)
                 losses = torch.stack([preference_loss(r, y) for r in rets_t])
                 probs = torch.stack([prob_second_preferred(r) for r in rets_t])
-                sel = self.selector.select(losses, probs, y, epoch)
+                fold = torch.as_tensor(idx % k_models, device=self.device)
+                sel = self.selector.select(losses, probs, y, epoch, fold)
                 mask, target = sel.mask[k], sel.target[k]
                 loss_k = preference_loss(own, target)
                 loss = (loss_k * mask).sum() / mask.sum().clamp(min=1)

@@ -60,7 +60,8 @@ class Selector:
             return {k}
         if self.name == "self" and not self.cfg.gamma_auto:
             return {k}
-        if self.name == "tri" and not (self.cfg.agree or self.cfg.flip_confident or self.cfg.gamma_auto):
+        if self.name == "tri" and not (self.cfg.agree or self.cfg.flip_confident or self.cfg.gamma_auto
+                                       or self.cfg.holdout):
             return {k, peer_of(k, num_models)}
         return set(range(num_models))
 
@@ -75,9 +76,13 @@ class Selector:
             gamma = 1.0 - ramp * (1.0 - gamma)
         return gamma
 
-    def select(self, losses: torch.Tensor, probs: torch.Tensor, y: torch.Tensor, epoch: int) -> Selection:
-        """losses, probs: (K, N) per-model loss and P[sigma_1 > sigma_0]; y: (N,) labels."""
+    def select(self, losses: torch.Tensor, probs: torch.Tensor, y: torch.Tensor, epoch: int,
+               fold: torch.Tensor | None = None) -> Selection:
+        """losses, probs: (K, N) per-model loss and P[sigma_1 > sigma_0]; y: (N,) labels;
+        fold: (N,) fold of each pair (dataset index mod K), used by the ``holdout`` option."""
         k_models, _ = losses.shape
+        if self.name == "tri" and self.cfg.holdout and fold is not None and k_models >= 2:
+            return self._holdout(losses, y, epoch, fold)
         target = y.unsqueeze(0).expand(k_models, -1).clone()
         if self.name == "none":
             return Selection(torch.ones_like(losses, dtype=torch.bool), target)
@@ -105,6 +110,29 @@ class Selector:
                 contrary = (p_label[others] < 1 - c).all(0) & (y != 0.5)
                 target[k, contrary] = 1.0 - y[contrary]
                 mask[k, contrary] = True
+        return Selection(mask, target)
+
+    def _holdout(self, losses: torch.Tensor, y: torch.Tensor, epoch: int, fold: torch.Tensor) -> Selection:
+        """Tri-teaching with held-out judges: pair i is only ever trained on by the models other
+        than fold(i), and judged by model fold(i), which has never fitted its label — so its loss
+        is not lowered by memorising a noisy label."""
+        k_models, n = losses.shape
+        judge_loss = losses.gather(0, fold.view(1, -1)).squeeze(0)  # (N,)
+        target = y.unsqueeze(0).expand(k_models, -1).clone()
+        mask = torch.zeros(k_models, n, dtype=torch.bool, device=losses.device)
+        rate = self.keep_rate(epoch)
+        for k in range(k_models):
+            cand = fold != k
+            if not cand.any():
+                continue
+            if self.cfg.keep_threshold is not None and epoch >= self.cfg.warmup_epochs:
+                keep = cand & (judge_loss < -math.log(self.cfg.keep_threshold))
+            else:
+                sub = torch.nonzero(cand).flatten()
+                keep_sub = small_loss_mask(judge_loss[sub], rate)
+                keep = torch.zeros(n, dtype=torch.bool, device=losses.device)
+                keep[sub[keep_sub]] = True
+            mask[k] = keep
         return Selection(mask, target)
 
     def _rime(self, probs: torch.Tensor, y: torch.Tensor, target: torch.Tensor) -> Selection:

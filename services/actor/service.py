@@ -40,6 +40,7 @@ class ActorService:
         self.policy_env_steps = 0
         self.have_policy = False
         self.granted = 0
+        self.learner_incarnation = -1
         self.sent_steps = 0
         self.seq = 0
         self.episode = 0
@@ -106,6 +107,10 @@ class ActorService:
             except BadMessage as e:
                 self.drops.add(f"control:{e.reason}")
                 continue
+            if c.incarnation != self.learner_incarnation:
+                # A (re)started learner counts from its checkpoint: adopt its count of our steps.
+                self.learner_incarnation = int(c.incarnation)
+                self.sent_steps = int(c.received_steps.get(self.id, 0))
             if self.id in c.granted_steps:
                 self.granted = int(c.granted_steps[self.id])
             if c.stop:

@@ -79,8 +79,15 @@ class PolicySnapshot(_message.Message):
     def __init__(self, run: _Optional[str] = ..., version: _Optional[int] = ..., env_steps: _Optional[int] = ..., weights: _Optional[bytes] = ..., task: _Optional[str] = ...) -> None: ...
 
 class Control(_message.Message):
-    __slots__ = ("run", "granted_steps", "stop", "learner_env_steps")
+    __slots__ = ("run", "granted_steps", "stop", "learner_env_steps", "received_steps", "incarnation")
     class GrantedStepsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    class ReceivedStepsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
@@ -91,11 +98,15 @@ class Control(_message.Message):
     GRANTED_STEPS_FIELD_NUMBER: _ClassVar[int]
     STOP_FIELD_NUMBER: _ClassVar[int]
     LEARNER_ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
+    RECEIVED_STEPS_FIELD_NUMBER: _ClassVar[int]
+    INCARNATION_FIELD_NUMBER: _ClassVar[int]
     run: str
     granted_steps: _containers.ScalarMap[str, int]
     stop: bool
     learner_env_steps: int
-    def __init__(self, run: _Optional[str] = ..., granted_steps: _Optional[_Mapping[str, int]] = ..., stop: bool = ..., learner_env_steps: _Optional[int] = ...) -> None: ...
+    received_steps: _containers.ScalarMap[str, int]
+    incarnation: int
+    def __init__(self, run: _Optional[str] = ..., granted_steps: _Optional[_Mapping[str, int]] = ..., stop: bool = ..., learner_env_steps: _Optional[int] = ..., received_steps: _Optional[_Mapping[str, int]] = ..., incarnation: _Optional[int] = ...) -> None: ...
 
 class PreferenceQuery(_message.Message):
     __slots__ = ("run", "id", "task", "seg0", "seg1", "round", "created")

@@ -49,14 +49,18 @@ class LearnerService:
         self.received: dict[str, int] = {}  # env steps from each actor's current incarnation
         self.last_seq: dict[str, int] = {}
         self.live_actors: set[str] = set()
+        self.seg_versions: dict[str, tuple[int, int]] = {}  # actor -> (first, latest) policy version seen
         self.label_seq = 0  # highest labeller seq seen
         self.round_deadline: float | None = None
+        self.round_retry_at = 0.0
+        self.labellers: set[str] = set()
         self.round_labels = 0
         self.eval_buffer: dict[int, list[tuple[float, bool, int]]] = {}
         self.last_publish_update = -1
         self.stop_requested = False
         self.done = False
         self.t_start = time.time()
+        self.incarnation = int(self.t_start * 1000)
         self._ups_window: list[tuple[float, int]] = []
         self.status: dict = {}
 
@@ -162,7 +166,7 @@ class LearnerService:
             lab = rec.label
             y = label_to_y(lab)
             self.label_seq = max(self.label_seq, lab.seq)
-            if lab.query_id in self.learner.pending:
+            if lab.query_id in self.learner.pending or lab.query_id in self.learner.late:
                 return self.learner.add_labels({lab.query_id: y})
             if not rec.HasField("query"):
                 return 0
@@ -211,12 +215,14 @@ class LearnerService:
             if parsed is None or parsed[0] not in ("explore", "eval", "labeller"):
                 continue
             role, ident = parsed
+            group = self.labellers if role == "labeller" else self.live_actors if role == "explore" else None
             if "PUT" in kind:
-                if role == "explore":
-                    self.live_actors.add(ident)
+                if group is not None:
+                    group.add(ident)
                 self.run.log("joined", env_steps=self.learner.env_steps, role=role, id=ident)
             else:
-                self.live_actors.discard(ident)
+                if group is not None:
+                    group.discard(ident)
                 self.run.log("left", env_steps=self.learner.env_steps, role=role, id=ident)
 
     def _drain_segments(self) -> None:
@@ -230,17 +236,13 @@ class LearnerService:
                 self.drops.add(f"segment:{e.reason}")
                 continue
             a = seg.actor
-            if a in self.last_seq and m.seq <= self.last_seq[a] and m.seq == 0:
-                self.received[a] = 0  # the actor restarted: a new incarnation counts from zero
-            elif a in self.last_seq and m.seq <= self.last_seq[a]:
-                self.drops.add("segment:duplicate")
-                continue
             self.last_seq[a] = int(m.seq)
             self.received[a] = self.received.get(a, 0) + seg.length
             self.live_actors.add(a)
             seg.policy_version = int(m.policy_version)
             self.learner.add_segment(seg)
-            self._last_seg_version = seg.policy_version
+            first, _ = self.seg_versions.get(a, (seg.policy_version, 0))
+            self.seg_versions[a] = (first, seg.policy_version)
 
     def _drain_labels(self) -> None:
         for _key, payload in self.label_inbox.drain():
@@ -331,15 +333,19 @@ class LearnerService:
         allowed = min(allowed + cfg.learner.credit_slack, self.total_steps)
         excess = max(0, allowed - total)
         actors = sorted(self.live_actors) or sorted(self.received)
-        share = math.ceil(excess / max(1, len(actors)))
+        # Whole segments: an actor waits for a full segment's credit before starting one.
+        h = cfg.reward.segment_length
+        share = math.ceil(excess / max(1, len(actors)) / h) * h if excess > 0 else 0
         granted = {a: self.received.get(a, 0) + share for a in actors}
-        return pb.Control(run=cfg.run, granted_steps=granted, stop=stop, learner_env_steps=self.learner.env_steps)
+        return pb.Control(run=cfg.run, granted_steps=granted, stop=stop, learner_env_steps=self.learner.env_steps,
+                          received_steps=dict(self.received), incarnation=self.incarnation)
 
     def _reward_round(self) -> None:
         lrn = self.learner
         now = time.time()
         if self.round_deadline is None:
-            if not lrn.wants_queries():
+            # Queries published while no labeller listens would be lost: wait for one to be alive.
+            if not lrn.wants_queries() or not self.labellers or now < self.round_retry_at:
                 return
             queries = lrn.make_queries()
             for q in queries:
@@ -358,7 +364,9 @@ class LearnerService:
         self.round_deadline = None
         labels_new = self.round_labels
         if len(lrn.prefs) == 0:
-            lrn.skip_round()
+            # Nothing to learn from yet, and nothing can be updated without a reward model: ask
+            # again soon (actors are held at the seed steps meanwhile) rather than after num_interact.
+            self.round_retry_at = now + 1.0
             self.run.log("reward_skipped", env_steps=lrn.env_steps, abandoned=abandoned)
             return
         stats = lrn.train_reward()
@@ -377,6 +385,7 @@ class LearnerService:
             "labels": len(lrn.prefs), "reward_rounds": lrn.reward_rounds, "policy_version": lrn.policy_version,
             "success_rate": getattr(self, "last_eval", {}).get("success_rate"),
             "actors": sorted(self.live_actors), "received": dict(self.received), "dropped": self.drops.snapshot(),
+            "segment_versions": {a: list(v) for a, v in self.seg_versions.items()},
             "label_seq": self.label_seq, "final": final, "done": self.done, "time": time.time(), **extra,
         }
         tmp = self.run.path / "status.json.tmp"
