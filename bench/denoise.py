@@ -39,12 +39,16 @@ VARIANTS: dict[str, dict] = {
     "self": {"selector": "self"},
     "tri": {"selector": "tri"},
     "rime": {"selector": "rime"},
+    # keep what the peer does not confidently contradict (P(label) >= 0.2) instead of a fixed share
+    "tri+thr": {"selector": "tri", "keep_threshold": 0.2},
+    # judge each pair by the model that never trains on it (no memorised noisy labels), P >= 0.3
+    "tri+holdout": {"selector": "tri", "holdout": True, "keep_threshold": 0.3},
     "tri+warmup": {"selector": "tri", "warmup_epochs": 5},
     "tri+auto": {"selector": "tri", "gamma_auto": True, "warmup_epochs": 2},
     "tri+agree": {"selector": "tri", "agree": True},
     "tri+flip": {"selector": "tri", "flip_confident": 0.9, "warmup_epochs": 2},
-    "tri+auto+flip": {"selector": "tri", "gamma_auto": True, "flip_confident": 0.9, "warmup_epochs": 2},
 }
+DEFAULT_VARIANTS = ["none", "self", "tri", "rime", "tri+thr", "tri+holdout"]
 
 
 def random_rollout(env: MetaWorldEnv, rng: np.random.Generator):
@@ -122,14 +126,14 @@ def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="small version, under a minute")
     p.add_argument("--task", default="hammer-v3")
-    p.add_argument("--pairs", type=int, default=3000)
+    p.add_argument("--pairs", type=int, default=2000)
     p.add_argument("--heldout", type=int, default=2000)
-    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--epochs", type=int, default=15)
     p.add_argument("--hidden", type=int, default=256)
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--episodes-per-kind", type=int, default=15)
     p.add_argument("--eps", type=float, nargs="+", default=[0.2, 0.3, 0.4])
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS, choices=list(VARIANTS))
     p.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     p.add_argument("--plot", default="bench/results/denoise.png")
     p.add_argument("--threads", type=int, default=0)
@@ -137,7 +141,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         args.pairs, args.heldout, args.epochs, args.hidden, args.seeds, args.episodes_per_kind = \
             500, 500, 6, 64, 1, 4
-        args.variants = [v for v in args.variants if v in ("none", "self", "tri", "rime", "tri+auto+flip")]
+        args.variants = [v for v in args.variants if v in ("none", "tri", "rime", "tri+holdout")]
     if args.threads:
         torch.set_num_threads(args.threads)
     t0 = time.time()

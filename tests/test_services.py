@@ -1,0 +1,176 @@
+"""The services as separate OS processes over real Zenoh on loopback (what `trend up` starts)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+
+import pytest
+
+from services.launcher import Launcher
+from tests.svc_helpers import metrics, status, stored_labels, wait_for, write_config
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def launcher_factory(tmp_path):
+    made: list[Launcher] = []
+
+    def make(actors: int = 2, steps: int | None = None, **cfg) -> Launcher:
+        conf = write_config(tmp_path / f"cfg{len(made)}.toml", **cfg)
+        la = Launcher(str(conf), tmp_path / f"run{len(made)}", actors, steps, extra_env={"MUJOCO_GL": "egl"})
+        made.append(la)
+        return la
+
+    yield make
+    for la in made:
+        la.stop(timeout=10)
+        for c in la.children:
+            assert c.proc.poll() is not None, f"{c.name} left running"
+
+
+def test_trend_up_runs_actors_learner_labeller_and_eval_to_completion(launcher_factory):
+    la = launcher_factory(actors=2, steps=1000)
+    rc = la.run(display=False)
+    assert rc == 0
+    st = status(la.run_dir)
+    assert st["done"] and st["final"] and st["env_steps"] >= 1000
+    # segments arrived from both actors
+    assert set(st["received"]) == {"actor-0", "actor-1"} and min(st["received"].values()) > 0
+    # the labeller answered every query, and the reward ensemble trained on them
+    rounds = metrics(la.run_dir, "reward")
+    assert len(rounds) >= 3 and all(r["abandoned"] == 0 for r in rounds)
+    assert st["labels"] == stored_labels(la.run_dir) == sum(r["labels_new"] for r in rounds)
+    # weight versions rose and the actors adopted them (the version inside their segments rose)
+    assert st["policy_version"] > 5
+    for first, last in st["segment_versions"].values():
+        assert last > first
+    # eval episodes were reported and aggregated
+    assert len(metrics(la.run_dir, "eval")) >= 2
+    # updates kept the configured ratio of 1 per env step beyond the seed steps
+    assert st["updates"] == st["env_steps"] - 100
+    # every process exited, the learner with a final checkpoint
+    assert all(c.proc.poll() is not None for c in la.children)
+    assert (la.run_dir / "checkpoints").glob("ckpt_*.pt")
+    for name in ("learner", "labeller", "actor-0", "actor-1", "eval-0"):
+        assert (la.run_dir / "logs" / f"{name}.log").exists()
+
+
+def test_learner_killed_and_restarted_resumes_and_holds_every_stored_label(launcher_factory):
+    la = launcher_factory(actors=2, steps=1600, ckpt_s=1.0)
+    la.start_all()
+    wait_for(lambda: metrics(la.run_dir, "checkpoint") and status(la.run_dir).get("reward_rounds", 0) >= 2,
+             60, "two reward rounds and a checkpoint")
+    learner = la.child("learner")
+    os.kill(learner.proc.pid, signal.SIGKILL)
+    learner.proc.wait()
+    before = stored_labels(la.run_dir)
+    la.children.remove(learner)
+    la.start_learner()
+    wait_for(lambda: metrics(la.run_dir, "resume"), 60, "the learner to resume")
+    wait_for(lambda: la.child("learner").proc.poll() is not None, 120, "the run to finish")
+    assert la.child("learner").proc.returncode == 0
+    st = status(la.run_dir)
+    assert st["done"] and st["env_steps"] >= 1600
+    resume = metrics(la.run_dir, "resume")[-1]
+    assert resume["env_steps"] > 0
+    total = stored_labels(la.run_dir)
+    assert total >= before
+    assert st["labels"] == total  # every label the labeller stored is in the learner's dataset
+
+
+def test_labeller_killed_and_restarted_loses_no_label_and_learner_carries_on(launcher_factory):
+    la = launcher_factory(actors=1, steps=1400, label_timeout=2.0)
+    la.start_all()
+    wait_for(lambda: status(la.run_dir).get("reward_rounds", 0) >= 2, 60, "two reward rounds")
+    lab = la.child("labeller")
+    os.kill(lab.proc.pid, signal.SIGKILL)
+    lab.proc.wait()
+    stored = stored_labels(la.run_dir)
+    steps_at_kill = status(la.run_dir)["env_steps"]
+    la.children.remove(lab)
+    la.start_labeller()
+    wait_for(lambda: la.child("learner").proc.poll() is not None, 120, "the run to finish")
+    st = status(la.run_dir)
+    assert st["done"] and st["env_steps"] > steps_at_kill
+    assert stored_labels(la.run_dir) >= stored > 0
+    assert st["labels"] == stored_labels(la.run_dir)
+    assert len(metrics(la.run_dir, "reward")) > 2  # rounds went on after the restart
+
+
+def test_killed_actor_is_noticed_and_late_actor_gets_latest_weights(launcher_factory):
+    la = launcher_factory(actors=2, steps=2000)
+    la.start_all()
+    wait_for(lambda: status(la.run_dir).get("policy_version", 0) >= 4, 60, "a few policy versions")
+    a1 = la.child("actor-1")
+    os.kill(a1.proc.pid, signal.SIGKILL)
+    a1.proc.wait()
+    wait_for(lambda: any(r["id"] == "actor-1" for r in metrics(la.run_dir, "left")), 30, "the learner to notice")
+    steps = status(la.run_dir)["env_steps"]
+    wait_for(lambda: status(la.run_dir)["env_steps"] > steps + 100, 60, "progress with one actor")
+    version_now = status(la.run_dir)["policy_version"]
+    la.start_actor(5)  # a late actor
+    wait_for(lambda: "actor-5" in status(la.run_dir).get("segment_versions", {}), 60, "the late actor's segments")
+    first_version = status(la.run_dir)["segment_versions"]["actor-5"][0]
+    assert first_version >= version_now > 1
+
+
+def test_garbage_wrong_shapes_and_nan_on_the_segment_key_are_counted_and_dropped(launcher_factory):
+    import numpy as np
+    import zenoh
+
+    from services.bus import trend_pb2 as pb
+    from services.bus.codec import encode_segment
+    from services.bus.keys import Keys
+    from services.bus.session import open_session
+    from services.config import BusConfig
+    from trend_core.segments import Segment
+
+    la = launcher_factory(actors=1, steps=100_000)
+    la.start_all()
+    wait_for(lambda: status(la.run_dir).get("env_steps", 0) > 0, 60, "the run to start")
+    keys = Keys("t")
+
+    def seg(obs_rows=21, nan=False, act=0.0):
+        obs = np.zeros((obs_rows, 39), np.float32)
+        if nan:
+            obs[3, 3] = np.nan
+        return Segment(obs=obs, actions=np.full((20, 4), act, np.float32), rewards=np.zeros(20, np.float32),
+                       successes=np.zeros(20, bool), terminals=np.zeros(20, bool), actor="evil")
+
+    s = open_session(BusConfig(connect=[la.endpoint]))
+    try:
+        wait_for(lambda: list(s.liveliness().get(keys.alive_all, timeout=1.0)), 20, "the bus")
+        key = keys.segment("evil")
+        bad = [b"\xff\x00garbage" * 10, encode_segment(seg(obs_rows=7), "t", "button-press-v3").SerializeToString(),
+               encode_segment(seg(nan=True), "t", "button-press-v3").SerializeToString(),
+               encode_segment(seg(act=3.0), "t", "button-press-v3").SerializeToString(),
+               encode_segment(seg(), "other-run", "button-press-v3").SerializeToString(),
+               encode_segment(seg(), "t", "hammer-v3").SerializeToString()]
+        m = pb.Segment()
+        m.CopyFrom(encode_segment(seg(), "t", "button-press-v3"))
+        m.obs.data = m.obs.data[:-4]  # truncated array
+        bad.append(m.SerializeToString())
+        for payload in bad:
+            s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        want = {"segment:undecodable", "segment:bad_shape", "segment:non_finite", "segment:out_of_range",
+                "segment:wrong_run", "segment:wrong_task", "segment:bad_size"}
+        wait_for(lambda: want <= set(status(la.run_dir).get("dropped", {})), 30, f"drops {want}")
+    finally:
+        s.close()
+    steps = status(la.run_dir)["env_steps"]
+    wait_for(lambda: status(la.run_dir)["env_steps"] > steps, 30, "the learner to keep going")
+    assert la.child("learner").proc.poll() is None
+    assert "evil" not in status(la.run_dir)["received"]
+
+
+def test_role_commands_start_alone_and_reject_bad_config(tmp_path):
+    import subprocess
+
+    conf = write_config(tmp_path / "c.toml")
+    env = dict(os.environ, TREND_LEARNER__PUBLISH_EVERY="0")
+    r = subprocess.run([sys.executable, "-m", "services.cli", "learner", "-c", str(conf), "--run-dir",
+                        str(tmp_path / "r")], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "learner.publish_every" in r.stderr
