@@ -75,3 +75,18 @@ def test_pretrained_actor_imitates_demos():
     act = torch.tanh(obs[:, :2])
     losses = sac.pretrain_bc(obs, act, steps=300, lr=1e-3, batch=64)
     assert losses[-1] < 0.1 * losses[0]
+
+
+def test_numpy_policy_used_by_actors_matches_the_torch_actor():
+    from trend_core.sac import NumpyPolicy
+
+    torch.manual_seed(0)
+    actor = Actor(39, 4, hidden=64, layers=3, log_std_min=-5, log_std_max=2)
+    obs = np.random.default_rng(0).standard_normal((5, 39)).astype(np.float32)
+    npol = NumpyPolicy(actor.state_dict(), -5, 2)
+    with torch.no_grad():
+        mu, log_std = actor(torch.as_tensor(obs))
+    np.testing.assert_allclose(npol.mean_action(obs), torch.tanh(mu).numpy(), atol=1e-5)
+    np.testing.assert_allclose(npol._forward(obs)[1], log_std.numpy(), atol=1e-5)
+    a = npol.sample(obs)
+    assert a.shape == (5, 4) and np.abs(a).max() <= 1.0

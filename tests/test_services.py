@@ -59,10 +59,14 @@ def test_trend_up_runs_actors_learner_labeller_and_eval_to_completion(launcher_f
 
 
 def test_learner_killed_and_restarted_resumes_and_holds_every_stored_label(launcher_factory):
-    la = launcher_factory(actors=2, steps=1600, ckpt_s=1.0)
+    la = launcher_factory(actors=2, steps=1600, ckpt_s=2.0)
     la.start_all()
-    wait_for(lambda: metrics(la.run_dir, "checkpoint") and status(la.run_dir).get("reward_rounds", 0) >= 2,
-             60, "two reward rounds and a checkpoint")
+
+    def round_after_checkpoint():  # labels exist that the last checkpoint does not hold
+        ckpts, rounds = metrics(la.run_dir, "checkpoint"), metrics(la.run_dir, "reward")
+        return ckpts and len(rounds) >= 2 and rounds[-1]["time"] > ckpts[-1]["time"]
+
+    wait_for(round_after_checkpoint, 60, "a reward round after a checkpoint")
     learner = la.child("learner")
     os.kill(learner.proc.pid, signal.SIGKILL)
     learner.proc.wait()
@@ -75,7 +79,8 @@ def test_learner_killed_and_restarted_resumes_and_holds_every_stored_label(launc
     st = status(la.run_dir)
     assert st["done"] and st["env_steps"] >= 1600
     resume = metrics(la.run_dir, "resume")[-1]
-    assert resume["env_steps"] > 0
+    assert resume["recovered_labels"] > 0  # labels stored after the checkpoint came back from the labeller
+    assert resume["labels"] == before  # right after the restart the learner holds every stored label
     total = stored_labels(la.run_dir)
     assert total >= before
     assert st["labels"] == total  # every label the labeller stored is in the learner's dataset

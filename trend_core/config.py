@@ -67,6 +67,10 @@ class RewardConfig(_Section):
     early_stop_acc: float = Field(0.97, gt=0, le=1)
     segment_length: int = Field(50, ge=2, le=500)
     bf16: bool = False  # bf16 autocast for reward training (CPU/GPU)
+    # Peer losses for selection: "cached" reuses each model's prediction from its own last pass over
+    # the pair (at most one epoch old; costs nothing), "fresh" runs the peers on every minibatch
+    # (one extra forward per model and step, ~1.3x the epoch time).
+    peer_losses: Literal["cached", "fresh"] = "cached"
 
 
 class QueryConfig(_Section):

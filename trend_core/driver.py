@@ -145,7 +145,8 @@ class Trainer:
             if rec.full or done:
                 lrn.add_segment(rec.emit("local", self.episode, lrn.policy_version))
                 rec.start(obs, t0=t)
-                if lrn.wants_queries():
+                # No round at the very end: its labels could no longer change the policy.
+                if lrn.wants_queries() and lrn.env_steps < self.cfg.train.total_steps:
                     self.run.log("reward", env_steps=lrn.env_steps, round=lrn.reward_rounds,
                                  **reward_round(lrn, self.teacher))
         self.episode += 1

@@ -49,6 +49,12 @@ def preference_loss(returns: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return -((1.0 - y) * logp[:, 0] + y * logp[:, 1])
 
 
+def binary_preference_loss(p_second: torch.Tensor, y: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """The same cross-entropy from P[sigma_1 > sigma_0] instead of returns (selection only)."""
+    p = p_second.clamp(eps, 1 - eps)
+    return -((1.0 - y) * torch.log1p(-p) + y * torch.log(p))
+
+
 def prob_second_preferred(returns: torch.Tensor) -> torch.Tensor:
     """P_psi[sigma_1 > sigma_0] from segment returns (N, 2)."""
     return torch.softmax(returns, dim=-1)[:, 1]

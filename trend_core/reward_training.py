@@ -14,7 +14,13 @@ import numpy as np
 import torch
 
 from trend_core.config import RewardConfig
-from trend_core.reward import RewardEnsemble, preference_loss, prob_second_preferred, segment_returns
+from trend_core.reward import (
+    RewardEnsemble,
+    binary_preference_loss,
+    preference_loss,
+    prob_second_preferred,
+    segment_returns,
+)
 from trend_core.selection import Selector
 
 
@@ -70,6 +76,7 @@ class RewardTrainer:
         self.opts = [torch.optim.Adam(m.parameters(), lr=cfg.lr) for m in ensemble.members]
         self.rng = np.random.default_rng(seed)
         self.epochs_done = 0
+        self._cache = np.full((len(ensemble), 0), np.nan, np.float32)  # last P[s1 > s0] per model and pair
 
     def _autocast(self):
         if self.cfg.bf16:
@@ -98,6 +105,10 @@ class RewardTrainer:
 
     def train_epoch(self, data: PreferenceDataset, epoch: int) -> dict[str, float]:
         n, bs, k_models = len(data), self.cfg.batch_size, len(self.ensemble)
+        if self._cache.shape[1] < n:  # grow the peer-prediction cache with the dataset (NaN = unseen)
+            grown = np.full((k_models, max(n, 2 * self._cache.shape[1])), np.nan, np.float32)
+            grown[:, : self._cache.shape[1]] = self._cache
+            self._cache = grown
         if n == 0:
             return {"acc": 0.0, "loss": 0.0, "selected_frac": 0.0, "clean_ratio": float("nan")}
         perms = [self.rng.permutation(n) for _ in range(k_models)]
@@ -110,17 +121,23 @@ class RewardTrainer:
                 obs = torch.as_tensor(data.obs[idx], device=self.device)
                 act = torch.as_tensor(data.act[idx], device=self.device)
                 y = torch.as_tensor(data.y[idx], device=self.device)
-                needed = self.selector.inputs_for(k, k_models)
+                needed = self.selector.inputs_for(k, k_models) - {k}
                 with self._autocast():
                     own = segment_returns(self.ensemble.members[k], obs, act).float()
-                    with torch.no_grad():
-                        # Models the selector does not look at get a placeholder (never read).
-                        rets = [own.detach() if i == k or i not in needed else
-                                segment_returns(m, obs, act).float()
-                                for i, m in enumerate(self.ensemble.members)]
-                rets_t = torch.stack(rets)  # (K, B, 2)
-                losses = torch.stack([preference_loss(r, y) for r in rets_t])
-                probs = torch.stack([prob_second_preferred(r) for r in rets_t])
+                own_p = prob_second_preferred(own.detach())
+                self._cache[k, idx] = own_p.cpu().numpy()
+                # Row i: model i's P[sigma_1 > sigma_0] on this minibatch. Models the selector does
+                # not look at keep model k's values as a placeholder (never read).
+                probs = own_p.unsqueeze(0).repeat(k_models, 1)
+                for i in needed:
+                    cached = self._cache[i, idx]
+                    if self.cfg.peer_losses == "cached" and not np.isnan(cached).any():
+                        probs[i] = torch.as_tensor(cached, device=self.device)
+                    else:
+                        with torch.no_grad(), self._autocast():
+                            probs[i] = prob_second_preferred(
+                                segment_returns(self.ensemble.members[i], obs, act).float())
+                losses = binary_preference_loss(probs, y)
                 fold = torch.as_tensor(idx % k_models, device=self.device)
                 sel = self.selector.select(losses, probs, y, epoch, fold)
                 mask, target = sel.mask[k], sel.target[k]
@@ -159,7 +176,7 @@ class RewardTrainer:
 
     def state_dict(self) -> dict:
         return {"opts": [o.state_dict() for o in self.opts], "rng": self.rng.bit_generator.state,
-                "epochs_done": self.epochs_done,
+                "epochs_done": self.epochs_done, "cache": self._cache.copy(),
                 "selector": {"rounds": self.selector.rounds, "kl_max": self.selector._kl_max,
                              "kl_var": self.selector._kl_var}}
 
@@ -168,6 +185,7 @@ class RewardTrainer:
             o.load_state_dict(so)
         self.rng.bit_generator.state = s["rng"]
         self.epochs_done = s["epochs_done"]
+        self._cache = s["cache"].copy()
         self.selector.rounds = s["selector"]["rounds"]
         self.selector._kl_max = s["selector"]["kl_max"]
         self.selector._kl_var = s["selector"]["kl_var"]

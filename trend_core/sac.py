@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -202,3 +203,34 @@ class SAC:
         self.critic_opt.load_state_dict(s["critic_opt"])
         self.alpha_opt.load_state_dict(s["alpha_opt"])
         self.updates = s["updates"]
+
+
+class NumpyPolicy:
+    """The actor's forward pass in numpy, for rollout processes: one env step needs a 1x39 input
+    through a few small matrices, where torch's per-call overhead would cost more than the
+    simulator step itself. Same weights, same outputs as :class:`Actor` (a test checks it)."""
+
+    def __init__(self, state_dict: dict, log_std_min: float, log_std_max: float, seed: int = 0):
+        keys = sorted({k.rsplit(".", 1)[0] for k in state_dict}, key=lambda k: int(k.split(".")[1]))
+        self.layers = [(state_dict[f"{k}.weight"].detach().cpu().numpy().T.astype(np.float32).copy(),
+                        state_dict[f"{k}.bias"].detach().cpu().numpy().astype(np.float32).copy()) for k in keys]
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+        self.rng = np.random.default_rng(seed)
+
+    def _forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = np.asarray(obs, np.float32)
+        for w, b in self.layers[:-1]:
+            x = np.maximum(x @ w + b, 0.0)
+        w, b = self.layers[-1]
+        out = x @ w + b
+        half = out.shape[-1] // 2
+        mu, log_std = out[..., :half], out[..., half:]  # slicing: np.split costs ~5 us a call
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (np.tanh(log_std) + 1)
+        return mu, log_std
+
+    def mean_action(self, obs: np.ndarray) -> np.ndarray:
+        return np.tanh(self._forward(obs)[0])
+
+    def sample(self, obs: np.ndarray) -> np.ndarray:
+        mu, log_std = self._forward(obs)
+        return np.tanh(mu + np.exp(log_std) * self.rng.standard_normal(mu.shape, dtype=np.float32))

@@ -21,6 +21,7 @@ from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
 from trend_core.envs import MetaWorldEnv
 from trend_core.sac import Actor as PolicyNet
+from trend_core.sac import NumpyPolicy
 from trend_core.segments import SegmentRecorder
 
 
@@ -84,7 +85,9 @@ class ActorService:
             if snap.version <= self.version and self.have_policy:
                 return
             state = torch.load(io.BytesIO(snap.weights), weights_only=True)  # tensors only: safe
-            self.policy.load_state_dict(state)
+            self.policy.load_state_dict(state)  # validates names and shapes against our network
+            sc = self.cfg.sac
+            self.np_policy = NumpyPolicy(state, sc.log_std_min, sc.log_std_max, seed=self.seed + int(snap.version))
         except BadMessage as e:
             self.drops.add(f"policy:{e.reason}")
             return
@@ -128,13 +131,11 @@ class ActorService:
         return True
 
     # ---- acting --------------------------------------------------------------------------
-    @torch.no_grad()
     def _act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         if not self.have_policy:
             return self.rng.uniform(-1, 1, self.env.act_dim).astype(np.float32)
-        o = torch.as_tensor(obs).unsqueeze(0)
-        a = self.policy.mean_action(o) if deterministic else self.policy.sample(o)[0]
-        return a.squeeze(0).numpy()
+        p = self.np_policy
+        return p.mean_action(obs) if deterministic else p.sample(obs)
 
     def serve(self, max_episodes: int | None = None) -> None:
         self._open()

@@ -6,8 +6,10 @@ reasons and drop the message (see :class:`DropCounter`). Nothing malformed reach
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import Counter
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -58,25 +60,33 @@ def encode_array(a: np.ndarray, out: pb.Array | None = None) -> pb.Array:
     return msg
 
 
+_DTYPES = {d: np.dtype(d) for d in ALLOWED_DTYPES}
+
+
 def decode_array(msg: pb.Array, name: str, dtype: str | None = None, shape: tuple | None = None,
                  finite: bool = True) -> np.ndarray:
-    """Validate and view an Array. ``shape`` entries of None match any size."""
-    if msg.dtype not in ALLOWED_DTYPES:
-        raise BadMessage("bad_dtype", f"{name}: {msg.dtype!r}")
-    if dtype is not None and msg.dtype != dtype:
-        raise BadMessage("bad_dtype", f"{name}: {msg.dtype!r}, expected {dtype!r}")
-    dt = np.dtype(msg.dtype)
-    shp = tuple(int(s) for s in msg.shape)
-    n = int(np.prod(shp, dtype=np.int64)) if shp else 1
-    if n * dt.itemsize > MAX_ARRAY_BYTES:
-        raise BadMessage("too_large", f"{name}: {n * dt.itemsize} bytes")
-    if len(msg.data) != n * dt.itemsize:
-        raise BadMessage("bad_size", f"{name}: {len(msg.data)} bytes for shape {shp} {msg.dtype}")
-    if shape is not None and (len(shp) != len(shape) or any(e is not None and e != s for e, s in zip(shape, shp,
-                                                                                                         strict=True))):
-        raise BadMessage("bad_shape", f"{name}: {shp}, expected {shape}")
-    arr = np.frombuffer(msg.data, dtype=dt).reshape(shp).copy()  # writable, independent of the message
-    if finite and dt.kind == "f" and not np.isfinite(arr).all():
+    """Validate and decode an Array. ``shape`` entries of None match any size. (Written lean: it
+    runs for every array of every message, so per-call Python overhead is the cost.)"""
+    ds = msg.dtype
+    dt = _DTYPES.get(ds)
+    if dt is None or (dtype is not None and ds != dtype):
+        raise BadMessage("bad_dtype", f"{name}: {ds!r}" + (f", expected {dtype!r}" if dtype else ""))
+    shp = tuple(msg.shape)
+    nbytes = math.prod(shp) * dt.itemsize
+    if nbytes > MAX_ARRAY_BYTES:
+        raise BadMessage("too_large", f"{name}: {nbytes} bytes")
+    data = msg.data
+    if len(data) != nbytes:
+        raise BadMessage("bad_size", f"{name}: {len(data)} bytes for shape {shp} {ds}")
+    if shape is not None:
+        if len(shp) != len(shape):
+            raise BadMessage("bad_shape", f"{name}: {shp}, expected {shape}")
+        for e, got in zip(shape, shp, strict=True):
+            if e is not None and e != got:
+                raise BadMessage("bad_shape", f"{name}: {shp}, expected {shape}")
+    arr = np.frombuffer(data, dtype=dt).reshape(shp).copy()  # writable, independent of the message
+    # One reduction: a NaN or inf anywhere (or a sum overflowing float range) makes the sum non-finite.
+    if finite and dt.kind == "f" and arr.size and not math.isfinite(arr.sum(dtype=np.float64)):
         raise BadMessage("non_finite", name)
     return arr
 
@@ -92,15 +102,24 @@ def encode_segment(seg: Segment, run: str, task: str, seq: int = 0, episode_end:
     encode_array(seg.rewards.astype(np.float32, copy=False), m.rewards)
     encode_array(seg.successes.astype(bool, copy=False), m.successes)
     encode_array(seg.terminals.astype(bool, copy=False), m.terminals)
-    if seg.physics is not None:
+    if isinstance(seg.physics, RawPhysics):
+        m.physics.ParseFromString(seg.physics.payload)
+    elif seg.physics is not None:
         p = seg.physics
         for field in ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos"):
             encode_array(np.asarray(getattr(p, field), np.float64), getattr(m.physics, field))
     return m
 
 
+@dataclass
+class RawPhysics:
+    """Physics of a segment as received, not decoded (the learner never renders)."""
+
+    payload: bytes
+
+
 def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim: int | None = None,
-                   seg_len: int | None = None, task: str | None = None) -> Segment:
+                   seg_len: int | None = None, task: str | None = None, physics: bool = True) -> Segment:
     if m.run != run:
         raise BadMessage("wrong_run", f"{m.run!r}")
     if task is not None and m.task != task:
@@ -115,10 +134,13 @@ def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim:
     rewards = decode_array(m.rewards, "rewards", "<f4", (h,))
     succ = decode_array(m.successes, "successes", "|b1", (h,))
     term = decode_array(m.terminals, "terminals", "|b1", (h,))
-    if np.abs(acts).max() > 1.0 + 1e-6:
+    if acts.size and (acts.max() > 1.0 + 1e-6 or acts.min() < -1.0 - 1e-6):
         raise BadMessage("out_of_range", "actions outside [-1, 1]")
     phys = None
-    if m.HasField("physics"):
+    if m.HasField("physics") and not physics:
+        # Kept opaque: validated by whoever renders it (the labeller), forwarded as is otherwise.
+        phys = RawPhysics(m.physics.SerializeToString())
+    elif m.HasField("physics"):
         p = m.physics
         phys = SegmentPhysics(
             qpos=decode_array(p.qpos, "qpos", "<f8", (h + 1, None)),

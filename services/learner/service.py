@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from services.bus import trend_pb2 as pb
 from services.bus.codec import BadMessage, DropCounter, decode_segment, encode_segment, label_to_y, parse
@@ -49,6 +50,8 @@ class LearnerService:
         self.received: dict[str, int] = {}  # env steps from each actor's current incarnation
         self.last_seq: dict[str, int] = {}
         self.live_actors: set[str] = set()
+        self.episode_returns: dict[str, float] = {}
+        self.episode_success: dict[str, bool] = {}
         self.seg_versions: dict[str, tuple[int, int]] = {}  # actor -> (first, latest) policy version seen
         self.label_seq = 0  # highest labeller seq seen
         self.round_deadline: float | None = None
@@ -102,6 +105,10 @@ class LearnerService:
             if not resumed:
                 self.run.clear()
                 self.run.write_config(self.cfg)
+                # A learner killed before its first checkpoint still gets the labels already paid for.
+                recovered = self._fetch_stored_labels(attempts=4)
+                if recovered:
+                    self.run.log("recovered", env_steps=0, recovered_labels=recovered)
                 losses = self.learner.pretrain_bc()
                 if losses:
                     self.run.log("bc_pretrain", env_steps=0, steps=len(losses), first_loss=losses[0],
@@ -141,6 +148,10 @@ class LearnerService:
         self.label_seq, self.received, self.last_seq = svc["label_seq"], svc["received"], svc["last_seq"]
         self.run.truncate_metrics_after(self.learner.env_steps)
         recovered = self._fetch_stored_labels()
+        if self.learner.pending:  # a round was open at the checkpoint: give its labels time to come
+            self.round_deadline = time.time() + self.cfg.learner.label_timeout_s
+            self.round_started = time.time()
+            self.round_labels = 0
         self.run.log("resume", env_steps=self.learner.env_steps, checkpoint=str(path), labels=len(self.learner.prefs),
                      recovered_labels=recovered)
         return True
@@ -148,7 +159,9 @@ class LearnerService:
     def _fetch_stored_labels(self, attempts: int = 20) -> int:
         """Every label the labeller stored after our checkpoint (it may still be starting)."""
         for _ in range(attempts):
-            replies = list(self.session.get(f"{self.keys.labels}?since={self.label_seq}", timeout=5.0))
+            # Consolidation off: every reply has the same key, and Zenoh's default would keep only one.
+            replies = list(self.session.get(f"{self.keys.labels}?since={self.label_seq}", timeout=5.0,
+                                            consolidation=zenoh.ConsolidationMode.NONE))
             oks = [r.ok for r in replies if r.ok is not None]
             if oks:
                 n = 0
@@ -229,7 +242,8 @@ class LearnerService:
         for _key, payload in self.seg_inbox.drain(200):
             try:
                 m = parse(pb.Segment, payload)
-                seg = decode_segment(m, self.cfg.run, self.obs_dim, self.act_dim, task=self.cfg.env.task)
+                seg = decode_segment(m, self.cfg.run, self.obs_dim, self.act_dim, task=self.cfg.env.task,
+                                     physics=False)
                 if seg.length > self.cfg.reward.segment_length:
                     raise BadMessage("bad_shape", f"segment of {seg.length} steps")
             except BadMessage as e:
@@ -241,6 +255,14 @@ class LearnerService:
             self.live_actors.add(a)
             seg.policy_version = int(m.policy_version)
             self.learner.add_segment(seg)
+            self.episode_returns[a] = self.episode_returns.get(a, 0.0) + seg.true_return
+            self.episode_success[a] = self.episode_success.get(a, False) or bool(seg.successes.any())
+            if m.episode_end:
+                self.run.log("train", env_steps=self.learner.env_steps, actor=a, episode=int(m.episode),
+                             updates=self.learner.sac.updates, labels=len(self.learner.prefs),
+                             episode_return=self.episode_returns.pop(a),
+                             episode_success=float(self.episode_success.pop(a)),
+                             **getattr(self, "last_info", {}))
             first, _ = self.seg_versions.get(a, (seg.policy_version, 0))
             self.seg_versions[a] = (first, seg.policy_version)
 

@@ -1,0 +1,107 @@
+"""Actor throughput: env steps/s of the real actor service against the bare simulator loop.
+
+Baseline: MetaWorldEnv.step with uniform random actions, nothing else, one core.
+Actor: `trend actor` as its own process, acting with a published policy (numpy forward pass),
+recording physics state per step, encoding and publishing 50-step segments over Zenoh to this
+process, with unlimited credits. Rate measured at the receiver from first to last segment.
+
+    python bench/actor.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import socket
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from _common import emit, spawn_cli
+
+from services.bus import trend_pb2 as pb
+from services.bus.codec import DropCounter
+from services.bus.keys import Keys
+from services.bus.session import Inbox, open_session
+from services.config import BusConfig
+from trend_core.config import SACConfig
+from trend_core.envs import MetaWorldEnv
+from trend_core.sac import Actor
+
+
+def bare_loop(task: str, steps: int) -> float:
+    env = MetaWorldEnv(task, seed=0)
+    rng = np.random.default_rng(0)
+    env.reset()
+    t = time.perf_counter()
+    for _ in range(steps):
+        _, _, _, done = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        if done:
+            env.reset()
+    return steps / (time.perf_counter() - t)
+
+
+def actor_rate(task: str, episodes: int) -> tuple[float, int]:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    keys = Keys("bench")
+    session = open_session(BusConfig(listen=[ep]))
+    drops = DropCounter()
+    inbox = Inbox(session, keys.segments, drops)
+    cfg = SACConfig()
+    actor = Actor(39, 4, cfg.hidden, cfg.layers, cfg.log_std_min, cfg.log_std_max)
+    buf = io.BytesIO()
+    torch.save(actor.state_dict(), buf)
+    snap = pb.PolicySnapshot(run="bench", version=1, env_steps=0, weights=buf.getvalue(), task=task).SerializeToString()
+    queryable = session.declare_queryable(keys.policy, lambda q: q.reply(keys.policy, snap))
+    grant = pb.Control(run="bench", granted_steps={"a0": 10**12}, incarnation=1).SerializeToString()
+    with tempfile.TemporaryDirectory() as tmp:
+        conf = Path(tmp) / "c.toml"
+        conf.write_text(f'run = "bench"\n[env]\ntask = "{task}"\n')
+        env = {"TREND_BUS__CONNECT": json.dumps([ep]), "TREND_ACTOR__ID": "a0"}
+        proc = spawn_cli(["actor", "-c", str(conf), "--episodes", str(episodes)], env=env)
+        times, steps = [], 0
+        deadline = time.time() + 600
+        while proc.poll() is None and time.time() < deadline:
+            session.put(keys.control, grant)
+            item = inbox.get(timeout=0.05)
+            batch = ([item] if item is not None else []) + inbox.drain()
+            for _, payload in batch:
+                seg = pb.Segment()
+                seg.ParseFromString(payload)
+                times.append(time.perf_counter())
+                steps += seg.actions.shape[0]
+        for _, payload in inbox.drain():
+            times.append(time.perf_counter())
+            seg = pb.Segment()
+            seg.ParseFromString(payload)
+            steps += seg.actions.shape[0]
+    queryable.undeclare()
+    session.close()
+    first_seg_steps = 50
+    rate = (steps - first_seg_steps) / (times[-1] - times[0])
+    return rate, steps
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--task", default="button-press-v3")
+    p.add_argument("--episodes", type=int, default=10)
+    args = p.parse_args()
+    episodes = 2 if args.quick else args.episodes
+    base = bare_loop(args.task, episodes * 500)
+    rate, steps = actor_rate(args.task, episodes)
+    print(f"bare simulator loop: {base:.0f} steps/s; actor service: {rate:.0f} steps/s "
+          f"({steps} steps published, physics recorded)")
+    emit({"bench": "actor", "task": args.task, "bare_steps_per_s": base, "actor_steps_per_s": rate,
+          "steps": steps, "ratio": rate / base})
+
+
+if __name__ == "__main__":
+    main()
