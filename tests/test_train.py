@@ -52,7 +52,8 @@ checkpoint_every = 200
     run = tmp_path / "run"
     assert main(["train", "-c", str(cfg), "--run-dir", str(run), "--steps", "300", "--no-progress"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["env_steps"] == 300 and summary["labels"] == 40 and summary["updates"] == 200
+    # rounds at 100 (end of seed steps) and none at 300, the very end: 20 labels
+    assert summary["env_steps"] == 300 and summary["labels"] == 20 and summary["updates"] == 200
     folder = RunFolder(run)
     kinds = {r["kind"] for r in folder.read_metrics()}
     assert {"bc_pretrain", "eval", "reward", "train"} <= kinds
