@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Set everything up, then run the main job: TREND on Button-Press, eps = 0.4, 1 demo.
-# Extra arguments go to `trend train`, e.g. scripts/run.sh --steps 5000
+# Set everything up, then run the main job on the embedded default: `trend up` starts the learner,
+# the scripted labeller (eps = 0.4), two explore actors and an eval actor as local processes over
+# Zenoh on loopback — TREND on Button-Press with 1 demo. Extra arguments go to `trend up`,
+# e.g. scripts/run.sh --actors 4 --steps 5000
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/bootstrap.sh"
-exec .venv/bin/trend train --config configs/quickstart.toml "$@"
+exec .venv/bin/trend up --config configs/quickstart.toml "$@"

@@ -1,0 +1,97 @@
+"""Codecs round-trip segments and labels, and reject bad arrays with a reason."""
+
+import numpy as np
+import pytest
+
+from services.bus import trend_pb2 as pb
+from services.bus.codec import (
+    BadMessage,
+    DropCounter,
+    decode_array,
+    decode_segment,
+    encode_array,
+    encode_segment,
+    label_to_y,
+    parse,
+    y_to_choice,
+)
+from services.bus.keys import Keys
+from trend_core.envs import MetaWorldEnv
+from trend_core.segments import SegmentRecorder
+
+
+def _real_segment():
+    env = MetaWorldEnv("hammer-v3", seed=1, episode_length=30)
+    rec = SegmentRecorder(10)
+    obs = env.reset()
+    rec.start(obs, env)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        a = rng.uniform(-1, 1, 4).astype(np.float32)
+        obs, r, s, _ = env.step(a)
+        rec.record(a, obs, r, s, env)
+    return rec.emit("a0", 3, 7)
+
+
+def test_segment_round_trips_with_physics():
+    seg = _real_segment()
+    wire = encode_segment(seg, "run1", "hammer-v3", seq=5).SerializeToString()
+    back = decode_segment(parse(pb.Segment, wire), "run1", 39, 4, 10, task="hammer-v3")
+    for f in ("obs", "actions", "rewards", "successes"):
+        np.testing.assert_array_equal(getattr(back, f), getattr(seg, f))
+    np.testing.assert_array_equal(back.physics.qpos, seg.physics.qpos)
+    np.testing.assert_array_equal(back.physics.body_pos, seg.physics.body_pos)
+    assert (back.actor, back.episode, back.policy_version) == ("a0", 3, 7)
+
+
+def test_opaque_physics_is_forwarded_byte_for_byte():
+    seg = _real_segment()
+    m = encode_segment(seg, "r", "hammer-v3")
+    light = decode_segment(m, "r", physics=False)
+    again = encode_segment(light, "r", "hammer-v3")
+    assert again.physics.SerializeToString() == m.physics.SerializeToString()
+
+
+@pytest.mark.parametrize("mutate,reason", [
+    (lambda a: setattr(a, "dtype", ">f4"), "bad_dtype"),
+    (lambda a: setattr(a, "data", a.data[:-1]), "bad_size"),
+    (lambda a: a.shape.__setitem__(0, 3), "bad_size"),
+])
+def test_bad_arrays_are_rejected_with_a_reason(mutate, reason):
+    a = encode_array(np.zeros((4, 3), np.float32))
+    mutate(a)
+    with pytest.raises(BadMessage) as e:
+        decode_array(a, "x", "<f4", (4, 3))
+    assert e.value.reason == reason
+
+
+def test_nan_and_inf_are_rejected():
+    for bad in (np.nan, np.inf):
+        a = np.zeros(5, np.float32)
+        a[2] = bad
+        with pytest.raises(BadMessage, match="non_finite"):
+            decode_array(encode_array(a), "x")
+
+
+def test_labels_map_both_ways():
+    for y in (0.0, 1.0, 0.5, -1.0):
+        assert label_to_y(pb.PreferenceLabel(choice=y_to_choice(y))) == y
+    with pytest.raises(BadMessage):
+        label_to_y(pb.PreferenceLabel(choice=0))
+
+
+def test_garbage_bytes_are_undecodable_and_counted():
+    drops = DropCounter()
+    with pytest.raises(BadMessage) as e:
+        parse(pb.Segment, b"\xff\xff\xff garbage")
+    drops.add(e.value.reason)
+    assert drops.snapshot() == {"undecodable": 1}
+
+
+def test_key_expressions_reject_unsafe_ids():
+    k = Keys("exp1")
+    assert k.segment("actor-0") == "trend/exp1/segment/actor-0"
+    assert k.parse_alive(k.alive("explore", "actor-3")) == ("explore", "actor-3")
+    for bad in ("a/b", "*", "", "x" * 65):
+        with pytest.raises(ValueError):
+            k.segment(bad)
