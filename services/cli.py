@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -24,7 +25,7 @@ def _config(args: argparse.Namespace):
         for p in parts[:-1]:
             node = node.setdefault(p, {})
         node[parts[-1]] = _parse_env_value(raw)
-    return load_service_config(args.config, overrides=overrides)
+    return load_service_config(args.config or os.environ.get("TREND_CONFIG") or None, overrides=overrides)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -86,6 +87,15 @@ def cmd_labeller(args: argparse.Namespace) -> int:
     cfg = _config(args)
     LabellerService(cfg, _run_dir(args, cfg)).serve()
     return 0
+
+
+def cmd_health(args: argparse.Namespace) -> int:
+    from services.health import check
+
+    cfg = _config(args)
+    ok, msg = check(cfg, args.role or os.environ.get("TREND_ROLE", "learner"), args.timeout)
+    print(msg)
+    return 0 if ok else 1
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -157,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
     common(r)
     r.add_argument("--listen", action="append", help="endpoint to listen on (default tcp/0.0.0.0:7447)")
     r.set_defaults(func=cmd_router)
+
+    h = sub.add_parser("health", help="exit 0 when this role's liveliness token is on the bus (healthchecks)")
+    common(h)
+    h.add_argument("--role", choices=["learner", "labeller", "explore", "eval"], help="default: $TREND_ROLE")
+    h.add_argument("--timeout", type=float, default=5.0)
+    h.set_defaults(func=cmd_health)
 
     pl = sub.add_parser("plot", help="learning curves and clean-label ratio of one or more runs")
     pl.add_argument("runs", nargs="+", help="run folders")

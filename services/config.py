@@ -26,9 +26,28 @@ class BusConfig(_Section):
         return v
 
 
+def resolve_actor_id(ident: str) -> str:
+    """``auto``: the host name (unique per container replica), made safe for a key expression."""
+    if ident != "auto":
+        return ident
+    import re
+    import socket
+
+    return re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64] or "actor"
+
+
+def actor_seed_offset(ident: str, offset: int) -> int:
+    """Distinct seeds per actor: the configured offset, or one derived from an ``auto`` id."""
+    if offset or ident == "actor-0":
+        return offset
+    import zlib
+
+    return zlib.crc32(ident.encode()) % 100_000 + 1
+
+
 class ActorConfig(_Section):
     role: Literal["explore", "eval"] = "explore"
-    id: str = Field("actor-0", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    id: str = Field("actor-0", pattern=r"^[A-Za-z0-9_.-]{1,64}$")  # "auto": the host name
     seed_offset: int = 0  # actor seed = train.seed * 1000 + seed_offset (distinct per actor)
     record_physics: bool = True  # needed by the vlm/human labellers to re-render clips
     policy_wait_s: float = Field(30.0, gt=0)  # wait this long for a first policy, then act randomly

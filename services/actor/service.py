@@ -18,7 +18,7 @@ from services.bus import trend_pb2 as pb
 from services.bus.codec import BadMessage, DropCounter, encode_segment, parse
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
-from services.config import ServiceConfig
+from services.config import ServiceConfig, actor_seed_offset, resolve_actor_id
 from trend_core.envs import MetaWorldEnv
 from trend_core.sac import Actor as PolicyNet
 from trend_core.sac import NumpyPolicy
@@ -29,9 +29,10 @@ class ActorService:
     def __init__(self, cfg: ServiceConfig):
         self.cfg = cfg
         ac = cfg.actor
-        self.id, self.role = ac.id, ac.role
+        self.id, self.role = resolve_actor_id(ac.id), ac.role
         self.keys = Keys(cfg.run)
-        self.seed = cfg.train.seed * 1000 + ac.seed_offset + (500 if self.role == "eval" else 0)
+        offset = actor_seed_offset(self.id, ac.seed_offset)
+        self.seed = cfg.train.seed * 1_000_000 + offset + (500_000 if self.role == "eval" else 0)
         self.env = MetaWorldEnv(cfg.env.task, self.seed, cfg.env.episode_length)
         sc = cfg.sac
         torch.set_num_threads(1)  # actors are many and small: one thread each

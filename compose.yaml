@@ -1,0 +1,95 @@
+# docker compose up                       one host: router, learner, labeller, 2 explore actors, 1 eval actor
+# docker compose up --scale actor=8       more explore actors
+# TREND_LABELLER_MODE=human docker compose up    annotators at http://localhost:8080
+# Other hosts: see README "Multi-host" (actors connect to tcp/<router-host>:7447).
+name: trend
+
+x-trend: &trend
+  image: ${TREND_IMAGE:-trend:latest}
+  build:
+    context: .
+    dockerfile: docker/Dockerfile
+  restart: unless-stopped
+  volumes:
+    - runs:/runs
+  environment: &trend-env
+    TREND_RUN: ${TREND_RUN:-compose}
+    TREND_BUS__MODE: client
+    TREND_BUS__CONNECT: '["tcp/router:7447"]'
+    TREND_CONFIG: /app/configs/${TREND_CONFIG_NAME:-quickstart.toml}
+    MUJOCO_GL: egl
+
+services:
+  router:
+    # The official Zenoh router, the same 1.x release as the eclipse-zenoh Python binding.
+    image: eclipse/zenoh:1.10.2
+    restart: unless-stopped
+    command: ["-c", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./docker/zenoh-router.json5:/etc/zenoh/router.json5:ro
+    ports:
+      - "7447:7447"
+    healthcheck:
+      test: ["CMD-SHELL", "exec 3<>/dev/tcp/127.0.0.1/7447"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+
+  learner:
+    <<: *trend
+    command: ["trend", "learner", "--run-dir", "/runs/${TREND_RUN:-compose}"]
+    environment:
+      <<: *trend-env
+      TREND_ROLE: learner
+    depends_on:
+      router:
+        condition: service_healthy
+
+  labeller:
+    <<: *trend
+    command: ["trend", "labeller", "--run-dir", "/runs/${TREND_RUN:-compose}"]
+    environment:
+      <<: *trend-env
+      TREND_LABELLER__MODE: ${TREND_LABELLER_MODE:-scripted}
+      TREND_ROLE: labeller
+      GEMINI_API_KEY_FILE: /run/secrets/gemini_api_key
+    secrets:
+      - gemini_api_key
+    ports:
+      - "8080:8080"
+    depends_on:
+      router:
+        condition: service_healthy
+
+  actor:
+    <<: *trend
+    command: ["trend", "actor"]
+    environment:
+      <<: *trend-env
+      TREND_ACTOR__ROLE: explore
+      TREND_ACTOR__ID: auto          # the container's hostname: unique per replica
+      TREND_ROLE: explore
+    deploy:
+      replicas: 2
+    depends_on:
+      learner:
+        condition: service_healthy
+
+  eval-actor:
+    <<: *trend
+    command: ["trend", "actor"]
+    environment:
+      <<: *trend-env
+      TREND_ACTOR__ROLE: eval
+      TREND_ACTOR__ID: eval-0
+      TREND_ROLE: eval
+    depends_on:
+      learner:
+        condition: service_healthy
+
+secrets:
+  gemini_api_key:
+    file: ${GEMINI_API_KEY_FILE:-./docker/no-gemini-key}
+
+volumes:
+  runs:
