@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from trend_core.config import TrendConfig, _Section, load_config
 
@@ -63,9 +63,36 @@ class LearnerServiceConfig(_Section):
     actor_timeout_s: float = Field(10.0, gt=0)
 
 
+class VlmConfig(_Section):
+    backend: Literal["google-genai", "google-generativeai"] = "google-genai"
+    # Required in vlm mode: a current Gemini model (the paper's gemini-1.5-flash is shut down).
+    model: str | None = None
+    base_url: str | None = None  # None: Google's endpoint; tests point it at a local fake server
+    api_key_env: str = "GEMINI_API_KEY"  # or a Docker secret file named by $GEMINI_API_KEY_FILE
+    temperature: float = Field(0.0, ge=0, le=2)
+    timeout_s: float = Field(60.0, gt=0)
+    max_concurrency: int = Field(4, ge=1, le=64)
+    requests_per_minute: float = Field(60.0, gt=0)
+    max_retries: int = Field(4, ge=0, le=20)
+    backoff_base_s: float = Field(1.0, ge=0)
+    backoff_max_s: float = Field(30.0, ge=0)
+    breaker_failures: int = Field(5, ge=1)
+    breaker_cooldown_s: float = Field(60.0, gt=0)
+    retry_failed_after_s: float = Field(120.0, gt=0)
+    prompt: Literal["two_stage", "single_stage"] = "two_stage"
+    prompt_version: str = Field("v1", pattern=r"^[A-Za-z0-9_.-]+$")  # services/labeller/prompts/<version>/
+    frames: list[int] = Field(default_factory=lambda: [-1])  # step indices shown; -1 = last (RL-VLM-F)
+    render_size: int = Field(224, ge=32, le=1024)
+    image_size: int = Field(224, ge=32, le=1024)
+    cameras: dict[str, str] = Field(default_factory=dict)  # per task; default trend_core.envs.TASKS
+    crops: dict[str, tuple[float, float, float, float]] = Field(default_factory=dict)  # (l, t, r, b) fractions
+    goals: dict[str, str] = Field(default_factory=dict)  # per task; default TASKS[task].instruction
+
+
 class LabellerConfig(_Section):
     mode: Literal["scripted", "vlm", "human"] = "scripted"
     db: str | None = None  # SQLite file; default <run_dir>/labeller/labels.sqlite3
+    vlm: VlmConfig = VlmConfig()
 
 
 class ServiceConfig(TrendConfig):
@@ -73,6 +100,12 @@ class ServiceConfig(TrendConfig):
     actor: ActorConfig = ActorConfig()
     learner: LearnerServiceConfig = LearnerServiceConfig()
     labeller: LabellerConfig = LabellerConfig()
+
+    @model_validator(mode="after")
+    def _vlm_needs_a_model(self) -> ServiceConfig:
+        if self.labeller.mode == "vlm" and not self.labeller.vlm.model:
+            raise ValueError("labeller.vlm.model must name a Gemini model in vlm mode (e.g. gemini-2.5-flash)")
+        return self
 
 
 def load_service_config(path: str | Path | None = None, environ: dict[str, str] | None = None,

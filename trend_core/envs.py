@@ -28,13 +28,15 @@ class TaskSpec:
 
 TASKS: dict[str, TaskSpec] = {
     "button-press-v3": TaskSpec(
-        "button-press-v3", 1, "corner", "SawyerButtonPressV3Policy", "to press the red button in"
+        "button-press-v3", 1, "corner", "SawyerButtonPressV3Policy",
+        "to push the red button on the yellow box all the way in"
     ),
     "drawer-open-v3": TaskSpec(
         "drawer-open-v3", 2, "corner", "SawyerDrawerOpenV3Policy", "to open the drawer"
     ),
     "hammer-v3": TaskSpec(
-        "hammer-v3", 3, "corner3", "SawyerHammerV3Policy", "to hammer the nail into the wall"
+        "hammer-v3", 3, "corner3", "SawyerHammerV3Policy",
+        "to pick up the hammer and drive the nail into the box with it"
     ),
 }
 

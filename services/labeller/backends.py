@@ -27,6 +27,7 @@ class ScriptedBackend:
     query id, so a label does not depend on arrival order or on labeller restarts."""
 
     name = "scripted"
+    asynchronous = False
 
     def __init__(self, cfg: TeacherConfig):
         self.cfg = cfg
@@ -37,3 +38,41 @@ class ScriptedBackend:
         y = float(lab.y[0])
         return Answer(choice=y_to_choice(y), source="scripted", annotator=f"eps={self.cfg.eps:g}",
                       raw=pb.PreferenceLabel.Choice.Name(y_to_choice(y)))
+
+
+class VlmBackend:
+    """Gemini through one of the two SDKs (services/labeller/vlm.py). Rendering happens in the
+    labeller's loop (``prepare``); the HTTP work runs in worker threads (``run``)."""
+
+    name = "vlm"
+    asynchronous = True
+
+    def __init__(self, cfg, task: str, log_path, counters):
+        from services.labeller.vlm import BACKENDS, VlmClient, VlmImages, VlmLog, read_api_key
+
+        vc = cfg.labeller.vlm
+        key = read_api_key(vc.api_key_env)
+        if not key:
+            raise ValueError(f"vlm mode needs an API key in ${vc.api_key_env} or a file named by $GEMINI_API_KEY_FILE")
+        self.sdk = BACKENDS[vc.backend](vc.model, key, vc.base_url, vc.timeout_s, vc.temperature)
+        del key  # the key lives only inside the SDK client
+        self.log = VlmLog(log_path)
+        self.client = VlmClient(vc, self.sdk, self.log, task, counters)
+        self.images = VlmImages(vc, task)
+        self.source = f"vlm:{vc.model}"
+        self.max_concurrency = vc.max_concurrency
+        self.retry_failed_after_s = vc.retry_failed_after_s
+
+    def prepare(self, query_id: int, seg0: Segment, seg1: Segment) -> tuple[int, bytes, bytes]:
+        return query_id, self.images.image(seg0), self.images.image(seg1)
+
+    def run(self, job: tuple[int, bytes, bytes]) -> Answer:
+        qid, img0, img1 = job
+        res = self.client.ask(qid, img0, img1)
+        choice = {0: pb.PreferenceLabel.FIRST, 1: pb.PreferenceLabel.SECOND,
+                  -1: pb.PreferenceLabel.NO_PREFERENCE}[res.answer]
+        return Answer(choice=choice, source=self.source, annotator=self.sdk.name, raw=res.raw)
+
+    def close(self) -> None:
+        self.images.renderer.close()
+        self.log.close()

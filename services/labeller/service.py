@@ -17,16 +17,18 @@ from services.bus.codec import BadMessage, DropCounter, decode_segment, parse
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
-from services.labeller.backends import ScriptedBackend
+from services.labeller.backends import ScriptedBackend, VlmBackend
 from services.labeller.store import LabelStore, StoredLabel
 
 MAX_REPLY_LABELS = 5000  # per get; a learner asks again with the last seq it saw
 
 
-def make_backend(cfg: ServiceConfig):
+def make_backend(cfg: ServiceConfig, db_dir: Path, counters: DropCounter):
     mode = cfg.labeller.mode
     if mode == "scripted":
         return ScriptedBackend(cfg.teacher)
+    if mode == "vlm":
+        return VlmBackend(cfg, cfg.env.task, db_dir / "vlm.sqlite3", counters)
     raise NotImplementedError(f"labeller mode {mode!r} is not available in this build")
 
 
@@ -37,10 +39,20 @@ class LabellerService:
         self.keys = Keys(cfg.run)
         db = Path(cfg.labeller.db) if cfg.labeller.db else Path(run_dir) / "labeller" / "labels.sqlite3"
         self.store = LabelStore(db)
-        self.backend = make_backend(cfg)
-        self.drops = DropCounter()
+        self.drops = DropCounter()  # dropped messages and backend outcomes, by reason
+        self.backend = make_backend(cfg, db.parent, self.drops)
         self.stop_requested = False
         self.answered = 0
+        self.inflight: set[int] = set()
+        self.results: queue.Queue = queue.Queue()
+        self.pool = None
+        if getattr(self.backend, "asynchronous", False):
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(self.backend.max_concurrency, thread_name_prefix="vlm")
+        self.status_path = db.parent / "status.json"
+        self._last_retry = time.time()
+        self._last_status = 0.0
 
     def request_stop(self, *_a) -> None:
         self.stop_requested = True
@@ -64,9 +76,19 @@ class LabellerService:
                 item = self.query_inbox.get(timeout=0.05)
                 if item is not None:
                     self._on_query(item[1])
+                self._drain_results()
+                self._retry_failed()
+                if time.time() - self._last_status > 1.0:
+                    self.write_status()
         finally:
+            if self.pool is not None:
+                self.pool.shutdown(wait=True, cancel_futures=True)
+                self._drain_results()
+            self.write_status()
             self.token.undeclare()
             self.session.close()
+            if hasattr(self.backend, "close"):
+                self.backend.close()
             self.store.close()
 
     def _on_query(self, payload: bytes) -> None:
@@ -86,13 +108,70 @@ class LabellerService:
 
     def _answer(self, qid: int) -> None:
         payload = self.store.query_payload(qid)
-        if payload is None:
+        if payload is None or qid in self.inflight:
             return
         q = parse(pb.PreferenceQuery, payload)
-        ans = self.backend.label(qid, decode_segment(q.seg0, self.cfg.run), decode_segment(q.seg1, self.cfg.run))
+        seg0, seg1 = decode_segment(q.seg0, self.cfg.run), decode_segment(q.seg1, self.cfg.run)
+        if self.pool is None:
+            self._finish(qid, self.backend.label(qid, seg0, seg1))
+            return
+        try:
+            job = self.backend.prepare(qid, seg0, seg1)  # rendering stays on this thread (GL context)
+        except ValueError as e:
+            self.drops.add("labeller:unrenderable")
+            self.store.mark_failed(qid, str(e))
+            return
+        self.inflight.add(qid)
+        fut = self.pool.submit(self.backend.run, job)
+        fut.add_done_callback(lambda f, qid=qid: self.results.put((qid, f)))
+
+    def _drain_results(self) -> None:
+        from services.labeller.vlm import VlmError
+
+        while True:
+            try:
+                qid, fut = self.results.get_nowait()
+            except queue.Empty:
+                return
+            self.inflight.discard(qid)
+            if fut.cancelled():  # shutting down: the query stays pending, answered after a restart
+                continue
+            try:
+                ans = fut.result()
+            except VlmError as e:  # never turned into a label: failed, counted, retried later
+                self.store.mark_failed(qid, e.kind)
+                self.drops.add(f"labeller:failed:{e.kind}")
+                continue
+            except Exception as e:  # noqa: BLE001 (a backend bug must not kill the labeller)
+                self.store.mark_failed(qid, type(e).__name__)
+                self.drops.add(f"labeller:failed:{type(e).__name__}")
+                continue
+            self._finish(qid, ans)
+
+    def _retry_failed(self) -> None:
+        every = getattr(self.backend, "retry_failed_after_s", None)
+        if every is None or time.time() - self._last_retry < every:
+            return
+        self._last_retry = time.time()
+        for qid in self.store.failed_queries():
+            self.store.mark_pending(qid)
+            self._answer(qid)
+
+    def _finish(self, qid: int, ans) -> None:
         stored = self.store.add_label(qid, ans.choice, ans.source, ans.annotator, ans.raw)
         self.session.put(self.keys.label(qid), self._label_msg(stored).SerializeToString())
         self.answered += 1
+
+    def write_status(self) -> None:
+        import json
+        import os
+
+        self._last_status = time.time()
+        st = {"mode": self.cfg.labeller.mode, "answered": self.answered, "inflight": len(self.inflight),
+              "counters": self.drops.snapshot(), **self.store.counts(), **self.store.accuracy(), "time": time.time()}
+        tmp = self.status_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(st))
+        os.replace(tmp, self.status_path)
 
     def _label_msg(self, s: StoredLabel) -> pb.PreferenceLabel:
         return pb.PreferenceLabel(run=self.cfg.run, query_id=s.query_id, choice=s.choice, source=s.source,

@@ -13,6 +13,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS queries (
     id        INTEGER PRIMARY KEY,        -- the learner's query id (unique per run)
@@ -20,7 +22,8 @@ CREATE TABLE IF NOT EXISTS queries (
     round     INTEGER NOT NULL,
     payload   BLOB NOT NULL,              -- the PreferenceQuery message as received
     created   REAL NOT NULL,
-    status    TEXT NOT NULL DEFAULT 'pending'   -- pending | labelled | failed
+    status    TEXT NOT NULL DEFAULT 'pending',  -- pending | labelled | failed
+    error     TEXT                              -- why the last attempt failed
 );
 CREATE TABLE IF NOT EXISTS labels (
     seq       INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -55,6 +58,9 @@ class LabelStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(SCHEMA)
+        cols = {r[1] for r in self._db.execute("PRAGMA table_info(queries)")}
+        if "error" not in cols:  # a store written by an older version
+            self._db.execute("ALTER TABLE queries ADD COLUMN error TEXT")
 
     def close(self) -> None:
         with self._lock:
@@ -99,9 +105,46 @@ class LabelStore:
                 raise
         return StoredLabel(*row)
 
-    def mark_failed(self, qid: int) -> None:
+    def mark_failed(self, qid: int, error: str = "") -> None:
         with self._lock:
-            self._db.execute("UPDATE queries SET status='failed' WHERE id=? AND status='pending'", (qid,))
+            self._db.execute("UPDATE queries SET status='failed', error=? WHERE id=? AND status='pending'",
+                             (error, qid))
+
+    def mark_pending(self, qid: int) -> None:
+        with self._lock:
+            self._db.execute("UPDATE queries SET status='pending' WHERE id=? AND status='failed'", (qid,))
+
+    def failed_queries(self) -> list[int]:
+        with self._lock:
+            return [r[0] for r in self._db.execute("SELECT id FROM queries WHERE status='failed' ORDER BY id")]
+
+    def accuracy(self, limit: int | None = None) -> dict[str, float | int | None]:
+        """Agreement of stored labels with the true preference (the segments' ground-truth returns,
+        known for simulated queries): the VLM's or a human's label accuracy."""
+        from services.bus import trend_pb2 as pb
+        from trend_core.teacher import rational_label
+
+        sql = ("SELECT l.choice, q.payload FROM labels l JOIN queries q ON q.id = l.query_id ORDER BY l.seq DESC"
+               + (f" LIMIT {int(limit)}" if limit else ""))
+        with self._lock:
+            rows = self._db.execute(sql).fetchall()
+        decided = correct = nopref = 0
+        for choice, payload in rows:
+            if choice == pb.PreferenceLabel.NO_PREFERENCE:
+                nopref += 1
+                continue
+            q = pb.PreferenceQuery()
+            q.ParseFromString(payload)
+            r0 = np.frombuffer(q.seg0.rewards.data, "<f4").sum()
+            r1 = np.frombuffer(q.seg1.rewards.data, "<f4").sum()
+            truth = float(rational_label(np.array([r0]), np.array([r1]))[0])
+            if truth == 0.5:
+                continue
+            y = {pb.PreferenceLabel.FIRST: 0.0, pb.PreferenceLabel.SECOND: 1.0}.get(choice, 0.5)
+            decided += 1
+            correct += int(y == truth)
+        return {"labels_checked": len(rows), "accuracy": correct / decided if decided else None,
+                "no_preference": nopref}
 
     def labels_since(self, seq: int, limit: int = 100_000) -> list[StoredLabel]:
         with self._lock:
