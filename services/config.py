@@ -89,10 +89,23 @@ class VlmConfig(_Section):
     goals: dict[str, str] = Field(default_factory=dict)  # per task; default TASKS[task].instruction
 
 
+class HumanConfig(_Section):
+    host: str = "127.0.0.1"  # bind address: loopback unless you mean to expose it (compose sets 0.0.0.0)
+    port: int = Field(8080, ge=0, le=65535)
+    tokens: dict[str, str] = Field(default_factory=dict)  # annotator name -> bearer token
+    tokens_file: str | None = None  # lines "name:token" (e.g. a Docker secret); merged with tokens
+    lease_s: float = Field(300.0, gt=0)  # how long an annotator holds a query
+    overlap: float = Field(0.0, ge=0, le=1)  # share of queries offered to a second annotator (agreement)
+    clip_fps: int = Field(20, ge=1, le=60)
+    clip_size: int = Field(256, ge=64, le=1024)
+    max_body_bytes: int = Field(4096, ge=256)
+
+
 class LabellerConfig(_Section):
     mode: Literal["scripted", "vlm", "human"] = "scripted"
     db: str | None = None  # SQLite file; default <run_dir>/labeller/labels.sqlite3
     vlm: VlmConfig = VlmConfig()
+    human: HumanConfig = HumanConfig()
 
 
 class ServiceConfig(TrendConfig):

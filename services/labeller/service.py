@@ -29,6 +29,10 @@ def make_backend(cfg: ServiceConfig, db_dir: Path, counters: DropCounter):
         return ScriptedBackend(cfg.teacher)
     if mode == "vlm":
         return VlmBackend(cfg, cfg.env.task, db_dir / "vlm.sqlite3", counters)
+    if mode == "human":
+        from services.labeller.human import HumanBackend
+
+        return HumanBackend(cfg, db_dir)
     raise NotImplementedError(f"labeller mode {mode!r} is not available in this build")
 
 
@@ -69,8 +73,11 @@ class LabellerService:
         signal.signal(signal.SIGTERM, self.request_stop)
         signal.signal(signal.SIGINT, self.request_stop)
         try:
-            for qid in self.store.pending_queries():  # stored before a crash, never answered
-                self._answer(qid)
+            if hasattr(self.backend, "start"):
+                self.backend.start(self.store, self.drops)
+            if not getattr(self.backend, "external", False):
+                for qid in self.store.pending_queries():  # stored before a crash, never answered
+                    self._answer(qid)
             while not self.stop_requested and (until is None or time.time() < until):
                 self._serve_label_queries()
                 item = self.query_inbox.get(timeout=0.05)
@@ -78,6 +85,7 @@ class LabellerService:
                     self._on_query(item[1])
                 self._drain_results()
                 self._retry_failed()
+                self._publish_new()  # labels committed by the HTTP app (human mode), or left by a crash
                 if time.time() - self._last_status > 1.0:
                     self.write_status()
         finally:
@@ -104,7 +112,8 @@ class LabellerService:
             self.drops.add(f"query:{e.reason}")
             return
         self.store.add_query(q.id, q.task, q.round, payload)
-        self._answer(q.id)
+        if not getattr(self.backend, "external", False):  # human mode: annotators pull queries over HTTP
+            self._answer(q.id)
 
     def _answer(self, qid: int) -> None:
         payload = self.store.query_payload(qid)
@@ -158,9 +167,17 @@ class LabellerService:
             self._answer(qid)
 
     def _finish(self, qid: int, ans) -> None:
-        stored = self.store.add_label(qid, ans.choice, ans.source, ans.annotator, ans.raw)
-        self.session.put(self.keys.label(qid), self._label_msg(stored).SerializeToString())
+        self.store.add_label(qid, ans.choice, ans.source, ans.annotator, ans.raw)
         self.answered += 1
+        self._publish_new()
+
+    def _publish_new(self) -> None:
+        """Publish committed labels not yet published (after a crash too: the learner dedupes)."""
+        labels = self.store.unpublished()
+        for s in labels:
+            self.session.put(self.keys.label(s.query_id), self._label_msg(s).SerializeToString())
+        if labels:
+            self.store.mark_published([s.seq for s in labels])
 
     def write_status(self) -> None:
         import json

@@ -35,6 +35,20 @@ CREATE TABLE IF NOT EXISTS labels (
     created   REAL NOT NULL
 );
 CREATE INDEX IF NOT EXISTS queries_status ON queries(status);
+CREATE TABLE IF NOT EXISTS leases (
+    query_id  INTEGER PRIMARY KEY REFERENCES queries(id),
+    annotator TEXT NOT NULL,
+    swapped   INTEGER NOT NULL,         -- left/right swapped on the page for this query
+    expires   REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS annotations (   -- every human answer, second opinions included
+    id        INTEGER PRIMARY KEY AUTOINCREMENT,
+    query_id  INTEGER NOT NULL REFERENCES queries(id),
+    annotator TEXT NOT NULL,
+    choice    INTEGER NOT NULL,
+    created   REAL NOT NULL,
+    UNIQUE(query_id, annotator)
+);
 """
 
 
@@ -61,6 +75,43 @@ class LabelStore:
         cols = {r[1] for r in self._db.execute("PRAGMA table_info(queries)")}
         if "error" not in cols:  # a store written by an older version
             self._db.execute("ALTER TABLE queries ADD COLUMN error TEXT")
+        if "published" not in {r[1] for r in self._db.execute("PRAGMA table_info(labels)")}:
+            self._db.execute("ALTER TABLE labels ADD COLUMN published INTEGER NOT NULL DEFAULT 0")
+
+    # ---- publishing: a label is committed first, published after (and again after a crash) ----
+    def unpublished(self, limit: int = 1000) -> list[StoredLabel]:
+        with self._lock:
+            rows = self._db.execute("SELECT seq, query_id, choice, source, annotator, raw, created FROM labels "
+                                    "WHERE published=0 ORDER BY seq LIMIT ?", (limit,)).fetchall()
+        return [StoredLabel(*r) for r in rows]
+
+    def mark_published(self, seqs: list[int]) -> None:
+        with self._lock:
+            self._db.executemany("UPDATE labels SET published=1 WHERE seq=?", [(s,) for s in seqs])
+
+    def execute(self, sql: str, args: tuple = ()) -> list[tuple]:
+        """A read or single-statement write under the store's lock (used by the HTTP app)."""
+        with self._lock:
+            return self._db.execute(sql, args).fetchall()
+
+    def transaction(self):
+        """``with store.transaction() as db:`` — BEGIN IMMEDIATE ... COMMIT under the lock."""
+        store = self
+
+        class _Tx:
+            def __enter__(self):
+                store._lock.acquire()
+                store._db.execute("BEGIN IMMEDIATE")
+                return store._db
+
+            def __exit__(self, exc_type, exc, tb):
+                try:
+                    store._db.execute("ROLLBACK" if exc_type else "COMMIT")
+                finally:
+                    store._lock.release()
+                return False
+
+        return _Tx()
 
     def close(self) -> None:
         with self._lock:
