@@ -1,0 +1,148 @@
+"""Learning benchmark: a grid of method x task x eps x seed on `trend train`, with a summary table
+and the paper's figures (success vs env steps, mean +- std over seeds; clean-label ratio).
+
+Methods (the paper's Figures 2, 3 and 5):
+  trend         tri-teaching + demos + BC regulariser (TREND)
+  pebble        no selection + demos + BC regulariser (PEBBLE+demo)
+  rime          RIME's selector + demos + BC regulariser (RIME+demo)
+  self          self-teaching + demos + BC regulariser (ablation)
+  trend-nodemo  tri-teaching, no demos, no BC
+  bc            BC pretraining on the demos only, no online RL
+
+    python bench/learn.py --quick                                   # < 1 minute, smoke-sized
+    python bench/learn.py --protocol cpu                            # README's CPU protocol (~60-90 min)
+    python bench/learn.py --protocol gpu                            # the paper's settings, for a GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from _common import ROOT, emit
+
+METHODS: dict[str, list[str]] = {
+    "trend": ["reward.selector=tri", "bc.enabled=true"],
+    "pebble": ["reward.selector=none", "bc.enabled=true"],
+    "rime": ["reward.selector=rime", "bc.enabled=true"],
+    "self": ["reward.selector=self", "bc.enabled=true"],
+    "trend-nodemo": ["reward.selector=tri", "bc.enabled=false"],
+    "bc": ["train.online=false"],
+}
+
+PROTOCOLS = {
+    # 2-core CPU: Button-Press, eps 0.4, 1 demo; 20k env steps, 100 queries every 2k steps (1,000 labels),
+    # batch 256 with bf16 autocast; runs two at a time, one torch thread each.
+    "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1],
+            "methods": ["trend", "pebble", "bc"], "steps": 20_000, "parallel": 2,
+            "set": ["train.torch_threads=1", "train.eval_every=5000"]},
+    # The paper's settings as far as it states them (PEBBLE's otherwise): 1M steps, batch 512, fp32,
+    # 100 queries every 5k steps; all three tasks and noise levels, five seeds.
+    "gpu": {"config": "configs/button-press.toml", "tasks": ["button-press-v3", "drawer-open-v3", "hammer-v3"],
+            "eps": [0.2, 0.3, 0.4], "seeds": [0, 1, 2, 3, 4], "methods": list(METHODS), "steps": 1_000_000,
+            "parallel": 4, "set": ["train.device=cuda"]},
+    "quick": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0],
+              "methods": ["trend", "pebble", "bc"], "steps": 1000, "parallel": 2,
+              "set": ["train.torch_threads=1", "env.episode_length=250", "train.eval_every=500",
+                      "train.eval_episodes=2", "sac.seed_steps=250", "reward.num_interact=250",
+                      "reward.reward_batch=20",
+                      "bc.pretrain_steps=200", "sac.batch_size=64"]},
+}
+
+
+def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: int, steps: int,
+            extra: list[str]) -> dict:
+    run_dir = out / f"{method}_{task}_eps{eps:g}_s{seed}"
+    sets = [f"run={method}", f"env.task={task}", f"teacher.eps={eps}", f"train.seed={seed}", *extra,
+            *METHODS[method]]
+    args = [sys.executable, "-m", "services.cli", "train", "-c", str(ROOT / config), "--run-dir", str(run_dir),
+            "--steps", str(steps), "--no-progress"]
+    for s in sets:
+        args += ["--set", s]
+    t0 = time.time()
+    with open(out / f"{run_dir.name}.log", "wb") as log:
+        rc = subprocess.run(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode
+    return {"method": method, "task": task, "eps": eps, "seed": seed, "run_dir": str(run_dir), "rc": rc,
+            "wall_s": time.time() - t0}
+
+
+def summarise(run: dict, budgets: list[int]) -> dict:
+    from services.plot import load_run
+
+    data = load_run(Path(run["run_dir"]))
+    ev = data["eval"]
+    steps = np.array([s for s, _ in ev], float)
+    succ = np.array([v for _, v in ev], float)
+    at = {str(b): float(succ[steps <= b][-1]) if (steps <= b).any() else None for b in budgets}
+    auc = float(np.trapezoid(succ, steps) / (steps[-1] - steps[0])) if len(steps) > 1 else (float(succ[0]) if len(
+        succ) else None)
+    clean = [c for _, c in data["clean"]]
+    return {**run, "final_success": float(succ[-1]) if len(succ) else None, "success_at": at, "auc": auc,
+            "clean_ratio": float(np.mean(clean)) if clean else None}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--protocol", choices=list(PROTOCOLS), default="cpu")
+    p.add_argument("--quick", action="store_true", help="the 'quick' protocol (a smoke-sized grid)")
+    p.add_argument("--methods", nargs="+", choices=list(METHODS))
+    p.add_argument("--seeds", nargs="+", type=int)
+    p.add_argument("--steps", type=int)
+    p.add_argument("--parallel", type=int)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    proto = dict(PROTOCOLS["quick" if args.quick else args.protocol])
+    for k in ("methods", "seeds", "steps", "parallel"):
+        if getattr(args, k):
+            proto[k] = getattr(args, k)
+    out = Path(args.out or ROOT / "runs" / f"learn_{'quick' if args.quick else args.protocol}")
+    out.mkdir(parents=True, exist_ok=True)
+    grid = list(itertools.product(proto["methods"], proto["tasks"], proto["eps"], proto["seeds"]))
+    t0 = time.time()
+    with ThreadPoolExecutor(proto["parallel"]) as pool:
+        runs = list(pool.map(lambda g: run_one(out, proto["config"], *g, proto["steps"], proto["set"]), grid))
+    failed = [r for r in runs if r["rc"] != 0]
+    if failed:
+        print(f"{len(failed)} runs failed: see {out}/*.log", file=sys.stderr)
+    budgets = [proto["steps"] // 4, proto["steps"] // 2, proto["steps"]]
+    rows = [summarise(r, budgets) for r in runs if r["rc"] == 0]
+    table: dict[str, dict] = {}
+    for (m, t, e), group in itertools.groupby(sorted(rows, key=lambda r: (r["method"], r["task"], r["eps"])),
+                                              key=lambda r: (r["method"], r["task"], r["eps"])):
+        g = list(group)
+        fs = [r["final_success"] for r in g if r["final_success"] is not None]
+        cr = [r["clean_ratio"] for r in g if r["clean_ratio"] is not None]
+        table.setdefault(t, {}).setdefault(f"{e:g}", {})[m] = {
+            "seeds": [r["seed"] for r in g], "final_success": fs, "final_success_mean": float(np.mean(fs)) if fs
+            else None, "final_success_std": float(np.std(fs)) if fs else None,
+            "auc_mean": float(np.mean([r["auc"] for r in g if r["auc"] is not None])),
+            "success_at_mean": {b: float(np.mean([r["success_at"][b] for r in g if r["success_at"][b] is not None]))
+                                for b in map(str, budgets)},
+            "clean_ratio_mean": float(np.mean(cr)) if cr else None}
+    print(f"\n{'task':16s} {'eps':4s} {'method':13s} {'final success':>16s} {'AUC':>6s} {'clean':>6s}")
+    for t, per_eps in table.items():
+        for e, per_m in per_eps.items():
+            for m, v in per_m.items():
+                fs = f"{100 * v['final_success_mean']:.0f}% ± {100 * v['final_success_std']:.0f}" \
+                    if v["final_success_mean"] is not None else "-"
+                cr = f"{100 * v['clean_ratio_mean']:.0f}%" if v["clean_ratio_mean"] is not None else "-"
+                print(f"{t:16s} {e:4s} {m:13s} {fs:>16s} {100 * v['auc_mean']:5.0f}% {cr:>6s}")
+    from services.plot import plot_runs
+
+    for t in proto["tasks"]:
+        for e in proto["eps"]:
+            dirs = [Path(r["run_dir"]) for r in rows if r["task"] == t and r["eps"] == e]
+            if dirs:
+                plot_runs(dirs, out / f"{t}_eps{e:g}.png", group_by="run")
+    emit({"bench": "learn", "protocol": "quick" if args.quick else args.protocol, "steps": proto["steps"],
+          "wall_s": time.time() - t0, "failed_runs": len(failed), "table": table})
+
+
+if __name__ == "__main__":
+    main()
