@@ -51,12 +51,16 @@ services:
     environment:
       <<: *trend-env
       TREND_LABELLER__MODE: ${TREND_LABELLER_MODE:-scripted}
+      TREND_LABELLER__VLM__MODEL: ${TREND_VLM_MODEL:-gemini-2.5-flash}
+      TREND_LABELLER__HUMAN__HOST: 0.0.0.0     # inside the container; the port mapping decides exposure
+      TREND_LABELLER__HUMAN__TOKENS_FILE: /run/secrets/annotator_tokens
       TREND_ROLE: labeller
       GEMINI_API_KEY_FILE: /run/secrets/gemini_api_key
     secrets:
       - gemini_api_key
+      - annotator_tokens
     ports:
-      - "8080:8080"
+      - "127.0.0.1:8080:8080"  # annotators on this host; put a TLS proxy in front to open it wider
     depends_on:
       router:
         condition: service_healthy
@@ -90,6 +94,8 @@ services:
 secrets:
   gemini_api_key:
     file: ${GEMINI_API_KEY_FILE:-./docker/no-gemini-key}
+  annotator_tokens:
+    file: ${ANNOTATOR_TOKENS_FILE:-./docker/annotator-tokens.example}
 
 volumes:
   runs:

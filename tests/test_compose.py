@@ -50,7 +50,7 @@ def test_compose_file_is_valid_for_docker_compose_v2():
         assert json.loads(env["TREND_BUS__CONNECT"]) == ["tcp/router:7447"]  # explicit: no multicast across bridges
         assert services[name]["restart"] == "unless-stopped"
     assert services["learner"]["depends_on"]["router"]["condition"] == "service_healthy"
-    assert "gemini_api_key" in cfg["secrets"]
+    assert {"gemini_api_key", "annotator_tokens"} <= set(cfg["secrets"])
     assert services["labeller"]["ports"][0]["target"] == 8080
 
 
@@ -94,6 +94,7 @@ def test_every_compose_command_starts_as_a_local_process_and_reaches_the_bus(tmp
                 env[k] = (v.replace("tcp/router:7447", f"tcp/127.0.0.1:{port}")
                           .replace("/app/configs", str(ROOT / "configs")))
             env["GEMINI_API_KEY_FILE"] = str(ROOT / "docker" / "no-gemini-key")
+            env["TREND_LABELLER__HUMAN__TOKENS_FILE"] = str(ROOT / "docker" / "annotator-tokens.example")
             env["TREND_TRAIN__TORCH_THREADS"] = "1"
             env["TREND_BC__PRETRAIN_STEPS"] = "50"
             cmd = [c.replace("/runs", str(tmp_path / "runs")) for c in svc["command"]]
