@@ -30,7 +30,8 @@ services:
     ports:
       - "7447:7447"
     healthcheck:
-      test: ["CMD-SHELL", "exec 3<>/dev/tcp/127.0.0.1/7447"]
+      # the image's shell is busybox: ask the REST plugin (port 8000), else probe the protocol port
+      test: ["CMD-SHELL", "wget -q -O /dev/null http://127.0.0.1:8000/@/router/local || nc -z 127.0.0.1 7447"]
       interval: 10s
       timeout: 5s
       retries: 5

@@ -58,6 +58,7 @@ def test_happy_path_lease_clips_label_stats_and_the_label_reaches_the_learner(wo
     stats = httpx.get(lab.url + "/api/stats", headers=B).json()
     assert stats["labelled"] == 1 and stats["pending"] == 2 and stats["per_annotator"]["alice"]["labels"] == 1
     assert stats["you"] == "bob" and 0 <= stats["accuracy"] <= 1
+    assert stats["per_annotator"]["alice"]["accuracy"] in (0.0, 1.0)  # one label checked against the truth
     assert httpx.get(lab.url + "/openapi.json").json()["paths"]["/api/next"]
     assert "<video" in httpx.get(lab.url + "/").text
 

@@ -103,7 +103,11 @@ def encode_segment(seg: Segment, run: str, task: str, seq: int = 0, episode_end:
     encode_array(seg.successes.astype(bool, copy=False), m.successes)
     encode_array(seg.terminals.astype(bool, copy=False), m.terminals)
     if isinstance(seg.physics, RawPhysics):
-        m.physics.ParseFromString(seg.physics.payload)
+        raw = seg.physics.payload
+        if isinstance(raw, bytes):
+            m.physics.ParseFromString(raw)
+        else:
+            m.physics.CopyFrom(raw)
     elif seg.physics is not None:
         p = seg.physics
         for field in ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos"):
@@ -113,9 +117,10 @@ def encode_segment(seg: Segment, run: str, task: str, seq: int = 0, episode_end:
 
 @dataclass
 class RawPhysics:
-    """Physics of a segment as received, not decoded (the learner never renders)."""
+    """Physics of a segment as received, not decoded (the learner never renders): the protobuf
+    sub-message itself, or its serialised bytes."""
 
-    payload: bytes
+    payload: pb.Physics | bytes
 
 
 def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim: int | None = None,
@@ -139,7 +144,7 @@ def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim:
     phys = None
     if m.HasField("physics") and not physics:
         # Kept opaque: validated by whoever renders it (the labeller), forwarded as is otherwise.
-        phys = RawPhysics(m.physics.SerializeToString())
+        phys = RawPhysics(m.physics)
     elif m.HasField("physics"):
         p = m.physics
         phys = SegmentPhysics(

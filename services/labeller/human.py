@@ -43,6 +43,17 @@ def load_tokens(tokens: dict[str, str], tokens_file: str | None) -> dict[str, st
     return out
 
 
+def true_preference(payload: bytes) -> float | None:
+    """0 / 1 for the segment with the larger ground-truth return; None on a tie."""
+    import numpy as np
+
+    q = pb.PreferenceQuery()
+    q.ParseFromString(payload)
+    r0 = float(np.frombuffer(q.seg0.rewards.data, "<f4").sum())
+    r1 = float(np.frombuffer(q.seg1.rewards.data, "<f4").sum())
+    return None if r0 == r1 else float(r1 > r0)
+
+
 class LabelIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     choice: Literal["left", "right", "equal", "skip"]
@@ -212,18 +223,20 @@ def build_app(store, cfg, drops=None) -> FastAPI:
             if choice is None:  # undo the page's left/right swap
                 choice = (FIRST if body.choice == "left" else SECOND) if not swapped else \
                     (SECOND if body.choice == "left" else FIRST)
-            mine = db.execute("SELECT choice FROM annotations WHERE query_id=? AND annotator=?", (qid, who)).fetchone()
+            mine = db.execute("SELECT choice, raw FROM annotations WHERE query_id=? AND annotator=?",
+                              (qid, who)).fetchone()
             if mine is not None:
-                if mine[0] != choice:
+                # the same button again is a resend (the page's swap is undone already in mine[0])
+                if mine[1] != body.choice:
                     raise HTTPException(409, "you already labelled this query differently")
                 seq = db.execute("SELECT seq FROM labels WHERE query_id=?", (qid,)).fetchone()
-                return {"query_id": qid, "choice": pb.PreferenceLabel.Choice.Name(choice), "seq": seq[0] if seq
+                return {"query_id": qid, "choice": pb.PreferenceLabel.Choice.Name(mine[0]), "seq": seq[0] if seq
                         else None, "idempotent": True}
             label = db.execute("SELECT seq FROM labels WHERE query_id=?", (qid,)).fetchone()
             if label is not None and not (overlap_query(qid) and lease and lease[0] == who):
                 raise HTTPException(409, "this query is already labelled")
-            db.execute("INSERT INTO annotations(query_id, annotator, choice, created) VALUES (?,?,?,?)",
-                       (qid, who, choice, now))
+            db.execute("INSERT INTO annotations(query_id, annotator, choice, raw, created) VALUES (?,?,?,?,?)",
+                       (qid, who, choice, body.choice, now))
             if label is None:
                 cur = db.execute("INSERT INTO labels(query_id, choice, source, annotator, raw, created) "
                                  "VALUES (?,?,?,?,?,?)", (qid, choice, "human", who, body.choice, now))
@@ -248,6 +261,16 @@ def build_app(store, cfg, drops=None) -> FastAPI:
         agreement = sum(a == b for a, b in pairs) / len(pairs) if pairs else None
         skipped = store.execute("SELECT COUNT(*) FROM labels WHERE choice=?", (NOPREF,))[0][0]
         acc = store.accuracy()
+        for name, choice, payload in store.execute(
+                "SELECT a.annotator, a.choice, q.payload FROM annotations a JOIN queries q ON q.id=a.query_id "
+                "WHERE a.choice IN (?, ?)", (FIRST, SECOND)):
+            truth = true_preference(payload)
+            if truth is not None:
+                d = per[name]
+                d["checked"] = d.get("checked", 0) + 1
+                d["correct"] = d.get("correct", 0) + int((choice == SECOND) == (truth == 1.0))
+        for d in per.values():
+            d["accuracy"] = d.pop("correct", 0) / d["checked"] if d.get("checked") else None
         return {"pending": counts["queries_pending"], "labelled": counts["labels"] - skipped, "skipped": skipped,
                 "per_annotator": per, "labels_last_hour": hour, "agreement": agreement,
                 "agreement_pairs": len(pairs), "accuracy": acc["accuracy"], "you": who}

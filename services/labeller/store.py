@@ -46,6 +46,7 @@ CREATE TABLE IF NOT EXISTS annotations (   -- every human answer, second opinion
     query_id  INTEGER NOT NULL REFERENCES queries(id),
     annotator TEXT NOT NULL,
     choice    INTEGER NOT NULL,
+    raw       TEXT NOT NULL,              -- what the annotator pressed (left/right as shown)
     created   REAL NOT NULL,
     UNIQUE(query_id, annotator)
 );
