@@ -1,9 +1,11 @@
 """Actor throughput: env steps/s of the real actor service against the bare simulator loop.
 
-Baseline: MetaWorldEnv.step with uniform random actions, nothing else, one core.
 Actor: `trend actor` as its own process, acting with a published policy (numpy forward pass),
 recording physics state per step, encoding and publishing 50-step segments over Zenoh to this
 process, with unlimited credits. Rate measured at the receiver from first to last segment.
+Baseline: the bare simulator loop over the very same steps — the actor's env, same seed, the
+actions it published replayed open loop (MuJoCo is deterministic, so the physics work is
+identical; policy actions cost the simulator more contacts than random ones would).
 
     python bench/actor.py --quick
 """
@@ -32,19 +34,20 @@ from trend_core.envs import MetaWorldEnv
 from trend_core.sac import Actor
 
 
-def bare_loop(task: str, steps: int) -> float:
-    env = MetaWorldEnv(task, seed=0)
-    rng = np.random.default_rng(0)
+def bare_loop(task: str, seed: int, actions: list[np.ndarray]) -> float:
+    env = MetaWorldEnv(task, seed=seed)
     env.reset()
     t = time.perf_counter()
-    for _ in range(steps):
-        _, _, _, done = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+    steps = 0
+    for a in actions:
+        _, _, _, done = env.step(a)
+        steps += 1
         if done:
             env.reset()
     return steps / (time.perf_counter() - t)
 
 
-def actor_rate(task: str, episodes: int) -> tuple[float, int]:
+def actor_rate(task: str, episodes: int) -> tuple[float, int, list[np.ndarray]]:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -65,7 +68,7 @@ def actor_rate(task: str, episodes: int) -> tuple[float, int]:
         conf.write_text(f'run = "bench"\n[env]\ntask = "{task}"\n')
         env = {"TREND_BUS__CONNECT": json.dumps([ep]), "TREND_ACTOR__ID": "a0"}
         proc = spawn_cli(["actor", "-c", str(conf), "--episodes", str(episodes)], env=env)
-        times, steps = [], 0
+        times, steps, segs = [], 0, []
         deadline = time.time() + 600
         while proc.poll() is None and time.time() < deadline:
             session.put(keys.control, grant)
@@ -76,16 +79,20 @@ def actor_rate(task: str, episodes: int) -> tuple[float, int]:
                 seg.ParseFromString(payload)
                 times.append(time.perf_counter())
                 steps += seg.actions.shape[0]
+                segs.append(seg)
         for _, payload in inbox.drain():
             times.append(time.perf_counter())
             seg = pb.Segment()
             seg.ParseFromString(payload)
             steps += seg.actions.shape[0]
+            segs.append(seg)
     queryable.undeclare()
     session.close()
     first_seg_steps = 50
     rate = (steps - first_seg_steps) / (times[-1] - times[0])
-    return rate, steps
+    segs.sort(key=lambda m: m.seq)
+    actions = [a for m in segs for a in np.frombuffer(m.actions.data, "<f4").reshape(-1, 4)]
+    return rate, steps, actions
 
 
 def main() -> None:
@@ -93,14 +100,21 @@ def main() -> None:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--task", default="button-press-v3")
     p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
     episodes = 2 if args.quick else args.episodes
-    base = bare_loop(args.task, episodes * 500)
-    rate, steps = actor_rate(args.task, episodes)
+    from services.config import actor_seed_offset
+
+    rates, bases = [], []
+    for _ in range(1 if args.quick else args.repeats):  # interleaved: machine drift hits both alike
+        rate, steps, actions = actor_rate(args.task, episodes)
+        rates.append(rate)
+        bases.append(bare_loop(args.task, actor_seed_offset("a0", 0), actions))  # the actor's seed (train.seed 0)
+    rate, base = float(np.median(rates)), float(np.median(bases))
     print(f"bare simulator loop: {base:.0f} steps/s; actor service: {rate:.0f} steps/s "
           f"({steps} steps published, physics recorded)")
     emit({"bench": "actor", "task": args.task, "bare_steps_per_s": base, "actor_steps_per_s": rate,
-          "steps": steps, "ratio": rate / base})
+          "steps": steps, "repeats": len(rates), "ratio": rate / base})
 
 
 if __name__ == "__main__":

@@ -219,14 +219,29 @@ class NumpyPolicy:
 
     def _forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x = np.asarray(obs, np.float32)
-        for w, b in self.layers[:-1]:
-            x = np.maximum(x @ w + b, 0.0)
-        w, b = self.layers[-1]
-        out = x @ w + b
+        if x.ndim == 1:
+            out = self._forward_one(x)
+        else:
+            for w, b in self.layers[:-1]:
+                x = np.maximum(x @ w + b, 0.0)
+            w, b = self.layers[-1]
+            out = x @ w + b
         half = out.shape[-1] // 2
         mu, log_std = out[..., :half], out[..., half:]  # slicing: np.split costs ~5 us a call
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (np.tanh(log_std) + 1)
         return mu, log_std
+
+    def _forward_one(self, x: np.ndarray) -> np.ndarray:
+        """One observation, into preallocated buffers: no allocation per layer (the actor's hot path)."""
+        if not hasattr(self, "_bufs"):
+            self._bufs = [np.empty(w.shape[1], np.float32) for w, _ in self.layers]
+        for (w, b), buf in zip(self.layers, self._bufs, strict=True):
+            np.dot(x, w, out=buf)
+            buf += b
+            if buf is not self._bufs[-1]:
+                np.maximum(buf, 0.0, out=buf)
+            x = buf
+        return x.copy()
 
     def mean_action(self, obs: np.ndarray) -> np.ndarray:
         return np.tanh(self._forward(obs)[0])
