@@ -127,8 +127,9 @@ class Launcher:
                     os.killpg(c.proc.pid, signal.SIGKILL)
                     c.proc.wait()
 
-    def run(self, display: bool = True) -> int:
-        """Start everything, show one live status line, stop when the learner is done or on Ctrl-C."""
+    def run(self, display: bool = True, max_wall_s: float | None = None) -> int:
+        """Start everything, show one live status line, stop when the learner is done, on Ctrl-C, or
+        after ``max_wall_s`` (then the return code is 124)."""
         signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
         self.start_all()
         learner = self.child("learner")
@@ -136,8 +137,13 @@ class Launcher:
         last_print = 0.0
         rc = 0
         try:
+            started = time.time()
             while learner.proc.poll() is None:
                 time.sleep(0.5)
+                if max_wall_s is not None and time.time() - started > max_wall_s:
+                    print(f"\ntrend up: still running after {max_wall_s:.0f}s; stopping", file=sys.stderr)
+                    rc = 124
+                    break
                 dead = [c.name for c in self.children if c.proc.poll() not in (None, 0)]
                 if dead:
                     print(f"\ntrend up: {', '.join(dead)} exited with an error; logs in {self.run_dir / 'logs'}",

@@ -95,3 +95,17 @@ def test_key_expressions_reject_unsafe_ids():
     for bad in ("a/b", "*", "", "x" * 65):
         with pytest.raises(ValueError):
             k.segment(bad)
+
+
+def test_a_segment_with_opaque_physics_survives_a_checkpoint_pickle():
+    import io
+
+    import torch
+
+    seg = _real_segment()
+    m = encode_segment(seg, "r", "hammer-v3")
+    light = decode_segment(m, "r", physics=False)
+    buf = io.BytesIO()
+    torch.save({"pool": [light]}, buf)  # what the learner's checkpoint does with its segment pool
+    back = torch.load(io.BytesIO(buf.getvalue()), weights_only=False)["pool"][0]
+    assert encode_segment(back, "r", "hammer-v3").physics.SerializeToString() == m.physics.SerializeToString()

@@ -37,7 +37,7 @@ def test_same_labeller_in_scripted_or_vlm_mode_labels_learner_queries(tmp_path, 
     conf = write_config(tmp_path / "c.toml", steps=600, label_timeout=20)
     la = Launcher(str(conf), tmp_path / "run", actors=1, steps=600, extra_env=env)
     try:
-        assert la.run(display=False) == 0
+        assert la.run(display=False, max_wall_s=240) == 0
     finally:
         fake.stop()
     st = status(la.run_dir)

@@ -18,7 +18,7 @@ STEPS = 1500
 def test_trend_up_with_one_lockstep_actor_matches_trend_train(tmp_path):
     conf = write_config(tmp_path / "c.toml", steps=STEPS, slack=20)  # slack of one 20-step segment: lockstep
     la = Launcher(str(conf), tmp_path / "up", actors=1, steps=STEPS, extra_env={"MUJOCO_GL": "egl"})
-    assert la.run(display=False) == 0
+    assert la.run(display=False, max_wall_s=240) == 0
     up = status(la.run_dir)
 
     cfg = load_service_config(conf, environ={})

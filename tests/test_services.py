@@ -33,7 +33,7 @@ def launcher_factory(tmp_path):
 
 def test_trend_up_runs_actors_learner_labeller_and_eval_to_completion(launcher_factory):
     la = launcher_factory(actors=2, steps=1000)
-    rc = la.run(display=False)
+    rc = la.run(display=False, max_wall_s=240)
     assert rc == 0
     st = status(la.run_dir)
     assert st["done"] and st["final"] and st["env_steps"] >= 1000

@@ -122,6 +122,10 @@ class RawPhysics:
 
     payload: pb.Physics | bytes
 
+    def __reduce__(self):  # checkpoints pickle segments: store the bytes, not the message object
+        p = self.payload
+        return (RawPhysics, (p if isinstance(p, bytes) else p.SerializeToString(),))
+
 
 def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim: int | None = None,
                    seg_len: int | None = None, task: str | None = None, physics: bool = True) -> Segment:

@@ -118,10 +118,12 @@ class LearnerService:
                 self._publish_policy()
             self._loop()
         finally:
-            path = self.checkpoint()
-            self.control_pub.put(self._control(stop=self.done).SerializeToString())
-            self._write_status(final=True, checkpoint=str(path))
-            self._close()
+            try:
+                path = self.checkpoint()
+                self.control_pub.put(self._control(stop=self.done).SerializeToString())
+                self._write_status(final=True, checkpoint=str(path))
+            finally:
+                self._close()  # an open Zenoh session can hang the interpreter's exit
         return self.status
 
     # ---- checkpoint / resume -----------------------------------------------------------
