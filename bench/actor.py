@@ -34,20 +34,25 @@ from trend_core.envs import MetaWorldEnv
 from trend_core.sac import Actor
 
 
-def bare_loop(task: str, seed: int, actions: list[np.ndarray]) -> float:
-    env = MetaWorldEnv(task, seed=seed)
-    env.reset()
+def bare_loop(task: str, seed: int, per_env: list[list[np.ndarray]]) -> float:
+    """Env i (seed + 7919 i, as the actor seeds it) replays the actions env i took, the envs
+    interleaved step by step as the actor steps them (same physics work, same cache behaviour)."""
+    envs = [MetaWorldEnv(task, seed=seed + 7919 * i) for i in range(len(per_env))]
+    for env in envs:
+        env.reset()
     t = time.perf_counter()
     steps = 0
-    for a in actions:
-        _, _, _, done = env.step(a)
-        steps += 1
-        if done:
-            env.reset()
+    for k in range(max(len(a) for a in per_env)):
+        for env, actions in zip(envs, per_env, strict=True):
+            if k < len(actions):
+                _, _, _, done = env.step(actions[k])
+                steps += 1
+                if done:
+                    env.reset()
     return steps / (time.perf_counter() - t)
 
 
-def actor_rate(task: str, episodes: int) -> tuple[float, int, list[np.ndarray]]:
+def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, int, list[list[np.ndarray]]]:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -66,12 +71,16 @@ def actor_rate(task: str, episodes: int) -> tuple[float, int, list[np.ndarray]]:
     with tempfile.TemporaryDirectory() as tmp:
         conf = Path(tmp) / "c.toml"
         conf.write_text(f'run = "bench"\n[env]\ntask = "{task}"\n')
-        env = {"TREND_BUS__CONNECT": json.dumps([ep]), "TREND_ACTOR__ID": "a0"}
+        env = {"TREND_BUS__CONNECT": json.dumps([ep]), "TREND_ACTOR__ID": "a0",
+               "TREND_ACTOR__NUM_ENVS": str(num_envs)}
         proc = spawn_cli(["actor", "-c", str(conf), "--episodes", str(episodes)], env=env)
         times, steps, segs = [], 0, []
         deadline = time.time() + 600
+        last_grant = 0.0
         while proc.poll() is None and time.time() < deadline:
-            session.put(keys.control, grant)
+            if time.time() - last_grant > 0.05:  # as often as the learner sends credits, no more
+                session.put(keys.control, grant)
+                last_grant = time.time()
             item = inbox.get(timeout=0.05)
             batch = ([item] if item is not None else []) + inbox.drain()
             for _, payload in batch:
@@ -91,8 +100,11 @@ def actor_rate(task: str, episodes: int) -> tuple[float, int, list[np.ndarray]]:
     first_seg_steps = 50
     rate = (steps - first_seg_steps) / (times[-1] - times[0])
     segs.sort(key=lambda m: m.seq)
-    actions = [a for m in segs for a in np.frombuffer(m.actions.data, "<f4").reshape(-1, 4)]
-    return rate, steps, actions
+    # With unlimited credit the envs run in lockstep: env i plays episodes i, i + n, i + 2n, ...
+    per_env: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
+    for m in segs:
+        per_env[m.episode % num_envs].extend(np.frombuffer(m.actions.data, "<f4").reshape(-1, 4))
+    return rate, steps, per_env
 
 
 def main() -> None:
@@ -101,20 +113,21 @@ def main() -> None:
     p.add_argument("--task", default="button-press-v3")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--num-envs", type=int, default=4, help="envs per actor (actor.num_envs)")
     args = p.parse_args()
-    episodes = 2 if args.quick else args.episodes
+    episodes = (2 if args.quick else args.episodes) * args.num_envs
     from services.config import actor_seed_offset
 
     rates, bases = [], []
     for _ in range(1 if args.quick else args.repeats):  # interleaved: machine drift hits both alike
-        rate, steps, actions = actor_rate(args.task, episodes)
+        rate, steps, per_env = actor_rate(args.task, episodes, args.num_envs)
         rates.append(rate)
-        bases.append(bare_loop(args.task, actor_seed_offset("a0", 0), actions))  # the actor's seed (train.seed 0)
+        bases.append(bare_loop(args.task, actor_seed_offset("a0", 0), per_env))  # the actor's seed (train.seed 0)
     rate, base = float(np.median(rates)), float(np.median(bases))
-    print(f"bare simulator loop: {base:.0f} steps/s; actor service: {rate:.0f} steps/s "
-          f"({steps} steps published, physics recorded)")
+    print(f"bare simulator loop: {base:.0f} steps/s; actor service ({args.num_envs} envs, one batched policy "
+          f"call a step): {rate:.0f} steps/s ({steps} steps published, physics recorded)")
     emit({"bench": "actor", "task": args.task, "bare_steps_per_s": base, "actor_steps_per_s": rate,
-          "steps": steps, "repeats": len(rates), "ratio": rate / base})
+          "steps": steps, "repeats": len(rates), "num_envs": args.num_envs, "ratio": rate / base})
 
 
 if __name__ == "__main__":

@@ -50,6 +50,7 @@ class ActorConfig(_Section):
     id: str = Field("actor-0", pattern=r"^[A-Za-z0-9_.-]{1,64}$")  # "auto": the host name
     seed_offset: int = 0  # actor seed = train.seed * 1000 + seed_offset (distinct per actor)
     record_physics: bool = True  # needed by the vlm/human labellers to re-render clips
+    num_envs: int = Field(1, ge=1, le=64)  # explore: envs stepped together, one batched policy call
     policy_wait_s: float = Field(30.0, gt=0)  # wait this long for a first policy, then act randomly
     eval_pause_s: float = Field(0.0, ge=0)  # eval actor: pause between episodes
 

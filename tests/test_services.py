@@ -179,3 +179,14 @@ def test_role_commands_start_alone_and_reject_bad_config(tmp_path):
     r = subprocess.run([sys.executable, "-m", "services.cli", "learner", "-c", str(conf), "--run-dir",
                         str(tmp_path / "r")], env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "learner.publish_every" in r.stderr
+
+
+def test_an_actor_with_several_envs_feeds_the_learner_and_keeps_the_ratio(tmp_path):
+    conf = write_config(tmp_path / "c.toml", steps=800)
+    la = Launcher(str(conf), tmp_path / "run", actors=1, steps=800,
+                  extra_env={"MUJOCO_GL": "egl", "TREND_ACTOR__NUM_ENVS": "3"})
+    assert la.run(display=False, max_wall_s=240) == 0
+    st = status(la.run_dir)
+    assert st["done"] and st["env_steps"] >= 800 and st["updates"] == st["env_steps"] - 100
+    episodes = {r["episode"] for r in metrics(la.run_dir, "train")}
+    assert len(episodes) >= 6  # three envs, each finishing its own 100-step episodes

@@ -33,7 +33,9 @@ class ActorService:
         self.keys = Keys(cfg.run)
         offset = actor_seed_offset(self.id, ac.seed_offset)
         self.seed = cfg.train.seed * 1_000_000 + offset + (500_000 if self.role == "eval" else 0)
-        self.env = MetaWorldEnv(cfg.env.task, self.seed, cfg.env.episode_length)
+        n_envs = ac.num_envs if self.role == "explore" else 1
+        self.envs = [MetaWorldEnv(cfg.env.task, self.seed + 7919 * i, cfg.env.episode_length) for i in range(n_envs)]
+        self.env = self.envs[0]
         sc = cfg.sac
         torch.set_num_threads(1)  # actors are many and small: one thread each
         self.policy = PolicyNet(self.env.obs_dim, self.env.act_dim, sc.hidden, sc.layers, sc.log_std_min,
@@ -45,7 +47,8 @@ class ActorService:
         self.learner_incarnation = -1
         self.sent_steps = 0
         self.seq = 0
-        self.episode = 0
+        self.episode = 0  # episodes finished
+        self.started_episodes = 0
         self.drops = DropCounter()
         self.stop_requested = False
         self.learner_stop = False
@@ -120,21 +123,11 @@ class ActorService:
             if c.stop:
                 self.learner_stop = True
 
-    def _wait_for_credit(self, steps: int) -> bool:
-        """Block until the learner grants ``steps`` more env steps; False when stopping."""
-        while self.sent_steps + steps > self.granted:
-            if self.stop_requested or self.learner_stop:
-                return False
-            item = self.control_inbox.get(timeout=0.2)
-            if item is not None:
-                self.control_inbox.q.put(item)  # let _poll_inboxes parse it with the rest
-            self._poll_inboxes()
-        return True
-
     # ---- acting --------------------------------------------------------------------------
     def _act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        """One action for an observation (act_dim,), or a batch of them for (k, obs_dim)."""
         if not self.have_policy:
-            return self.rng.uniform(-1, 1, self.env.act_dim).astype(np.float32)
+            return self.rng.uniform(-1, 1, obs.shape[:-1] + (self.env.act_dim,)).astype(np.float32)
         p = self.np_policy
         return p.mean_action(obs) if deterministic else p.sample(obs)
 
@@ -148,42 +141,73 @@ class ActorService:
                 if max_episodes is not None and self.episode >= max_episodes:
                     break
                 if self.role == "explore":
-                    self._explore_episode()
-                else:
-                    self._eval_round()
+                    self._explore(max_episodes)
+                    break
+                self._eval_round()
         finally:
             self.token.undeclare()
             self.session.close()
 
-    def _explore_episode(self) -> None:
+    def _explore(self, max_episodes: int | None) -> None:
+        """Step every env of this actor with one batched policy call per step. Each env holds the
+        credit for the segment it is recording; an env without credit waits while the others go
+        on. New weights are adopted by an env only when it starts a segment."""
         h = self.cfg.reward.segment_length
-        rec = SegmentRecorder(h, record_physics=self.cfg.actor.record_physics)
-        env = self.env
-        obs = env.reset()
-        rec.start(obs, env, t0=0)
-        t, done = 0, False
-        self._poll_inboxes()
-        if not self._wait_for_credit(min(h, env.max_steps)):
-            return
-        version = self.version
-        while not done:
-            action = self._act(obs, deterministic=False)
-            obs, r, s, done = env.step(action)
-            t += 1
-            rec.record(action, obs, r, s, env)
-            if rec.full or done:
-                seg = rec.emit(self.id, self.episode, version)
+        reserved = 0
+        states: list[dict | None] = [None] * len(self.envs)
+
+        def begin_episode(i: int) -> dict | None:
+            if max_episodes is not None and self.started_episodes >= max_episodes:
+                return None
+            env = self.envs[i]
+            rec = SegmentRecorder(h, record_physics=self.cfg.actor.record_physics)
+            obs = env.reset()
+            rec.start(obs, env, t0=0)
+            self.started_episodes += 1
+            return {"obs": obs, "rec": rec, "t": 0, "episode": self.started_episodes - 1, "running": False,
+                    "need": min(h, env.max_steps), "version": self.version}
+
+        for i in range(len(self.envs)):
+            states[i] = begin_episode(i)
+        while any(st is not None for st in states):
+            if self.stop_requested or self.learner_stop:
+                return
+            for st in states:  # envs waiting at a segment boundary take credit if there is some
+                if st is not None and not st["running"] and self.sent_steps + reserved + st["need"] <= self.granted:
+                    reserved += st["need"]
+                    st["running"], st["version"] = True, self.version
+            active = [i for i, st in enumerate(states) if st is not None and st["running"]]
+            if not active:
+                item = self.control_inbox.get(timeout=0.2)  # out of credit: wait for the learner
+                if item is not None:
+                    self.control_inbox.q.put(item)
+                self._poll_inboxes()
+                continue
+            actions = self._act(np.stack([states[i]["obs"] for i in active]), deterministic=False)
+            boundary = False
+            for i, action in zip(active, actions, strict=True):
+                st, env = states[i], self.envs[i]
+                obs, r, s, done = env.step(action)
+                st["t"] += 1
+                st["obs"] = obs
+                rec = st["rec"]
+                rec.record(action, obs, r, s, env)
+                if not (rec.full or done):
+                    continue
+                seg = rec.emit(self.id, st["episode"], st["version"])
                 self.pub.put(encode_segment(seg, self.cfg.run, self.cfg.env.task, self.seq, done).SerializeToString())
                 self.seq += 1
                 self.sent_steps += seg.length
+                reserved -= st["need"]
+                boundary = True
                 if done:
-                    break
-                self._poll_inboxes()  # adopt new weights between segments only
-                version = self.version
-                rec.start(obs, env, t0=t)
-                if not self._wait_for_credit(min(h, env.max_steps - t)):
-                    return
-        self.episode += 1
+                    self.episode += 1
+                    states[i] = begin_episode(i)
+                else:
+                    rec.start(obs, env, t0=st["t"])
+                    st["running"], st["need"] = False, min(h, env.max_steps - st["t"])
+            if boundary:
+                self._poll_inboxes()  # new weights and credits, between segments only
 
     def _eval_round(self) -> None:
         """Evaluate one snapshot for eval_episodes episodes, then wait for a newer one that is at
