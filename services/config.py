@@ -61,7 +61,6 @@ class LearnerServiceConfig(_Section):
     checkpoint_every_s: float = Field(120.0, gt=0)
     credit_slack: int = Field(500, ge=0)  # env steps actors may run ahead of the update ratio
     status_every_s: float = Field(1.0, gt=0)
-    actor_timeout_s: float = Field(10.0, gt=0)
 
 
 class VlmConfig(_Section):

@@ -7,7 +7,6 @@ teacher about ``reward_batch`` pairs. It is the yardstick for the distributed se
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -83,7 +82,6 @@ class Trainer:
         self.next_ckpt_at = t.checkpoint_every
         self.update_credit = 0.0
         self.last_update: dict[str, float] = {}
-        self.t_start = time.time()
         random_seed = t.seed_actions == "random" or (t.seed_actions == "auto" and self.learner.demos is None)
         self.random_seed_actions = random_seed
 

@@ -19,6 +19,13 @@ def _clean(v: Any) -> Any:
     return v
 
 
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Readers (the status line, healthchecks, tests) never see a half-written file."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj))
+    os.replace(tmp, path)
+
+
 class RunFolder:
     def __init__(self, path: str | Path):
         self.path = Path(path)

@@ -231,7 +231,6 @@ class ActorService:
             self.episode += 1
             if self.stop_requested:
                 return
-        self._last_eval_steps = env_steps
         while not self.stop_requested and not self.learner_stop:
             self._poll_inboxes()
             if self.version > version and self.policy_env_steps >= env_steps + cfg.train.eval_every:

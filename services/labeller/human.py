@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict
 
 from services.bus import trend_pb2 as pb
 from services.bus.codec import decode_segment
+from services.labeller.store import true_preference
 from trend_core.envs import task_spec
 
 STATIC = Path(__file__).parent / "static"
@@ -41,17 +42,6 @@ def load_tokens(tokens: dict[str, str], tokens_file: str | None) -> dict[str, st
                     raise ValueError(f"{tokens_file}: lines must be 'name:token', got {line!r}")
                 out[tok.strip()] = name.strip()
     return out
-
-
-def true_preference(payload: bytes) -> float | None:
-    """0 / 1 for the segment with the larger ground-truth return; None on a tie."""
-    import numpy as np
-
-    q = pb.PreferenceQuery()
-    q.ParseFromString(payload)
-    r0 = float(np.frombuffer(q.seg0.rewards.data, "<f4").sum())
-    r1 = float(np.frombuffer(q.seg1.rewards.data, "<f4").sum())
-    return None if r0 == r1 else float(r1 > r0)
 
 
 class LabelIn(BaseModel):
@@ -109,7 +99,7 @@ class ClipRenderer:
         self.pool.shutdown(wait=True)
 
 
-def build_app(store, cfg, drops=None) -> FastAPI:
+def build_app(store, cfg) -> FastAPI:
     hc = cfg.labeller.human
     tokens = load_tokens(hc.tokens, hc.tokens_file)
     task = cfg.env.task
@@ -293,7 +283,7 @@ class HumanBackend:
         import uvicorn
 
         hc = self.cfg.labeller.human
-        self.app = build_app(store, self.cfg, drops)
+        self.app = build_app(store, self.cfg)
         config = uvicorn.Config(self.app, host=hc.host, port=hc.port, log_level="warning", access_log=False)
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, name="http", daemon=True)

@@ -180,15 +180,12 @@ class LabellerService:
             self.store.mark_published([s.seq for s in labels])
 
     def write_status(self) -> None:
-        import json
-        import os
+        from trend_core.runfolder import write_json_atomic
 
         self._last_status = time.time()
-        st = {"mode": self.cfg.labeller.mode, "answered": self.answered, "inflight": len(self.inflight),
-              "counters": self.drops.snapshot(), **self.store.counts(), **self.store.accuracy(), "time": time.time()}
-        tmp = self.status_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(st))
-        os.replace(tmp, self.status_path)
+        write_json_atomic(self.status_path, {
+            "mode": self.cfg.labeller.mode, "answered": self.answered, "inflight": len(self.inflight),
+            "counters": self.drops.snapshot(), **self.store.counts(), **self.store.accuracy(), "time": time.time()})
 
     def _label_msg(self, s: StoredLabel) -> pb.PreferenceLabel:
         return pb.PreferenceLabel(run=self.cfg.run, query_id=s.query_id, choice=s.choice, source=s.source,

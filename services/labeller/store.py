@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.bus import trend_pb2 as pb
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS queries (
     id        INTEGER PRIMARY KEY,        -- the learner's query id (unique per run)
@@ -53,6 +55,15 @@ CREATE TABLE IF NOT EXISTS annotations (   -- every human answer, second opinion
 """
 
 
+def true_preference(payload: bytes) -> float | None:
+    """1.0 if sigma_1 has the larger ground-truth return in a stored query, 0.0 if sigma_0, None on a tie."""
+    q = pb.PreferenceQuery()
+    q.ParseFromString(payload)
+    r0 = float(np.frombuffer(q.seg0.rewards.data, "<f4").sum())
+    r1 = float(np.frombuffer(q.seg1.rewards.data, "<f4").sum())
+    return None if r0 == r1 else float(r1 > r0)
+
+
 @dataclass
 class StoredLabel:
     seq: int
@@ -73,6 +84,7 @@ class LabelStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(SCHEMA)
+        self._tally = {"seq": 0, "checked": 0, "decided": 0, "correct": 0, "nopref": 0}
         cols = {r[1] for r in self._db.execute("PRAGMA table_info(queries)")}
         if "error" not in cols:  # a store written by an older version
             self._db.execute("ALTER TABLE queries ADD COLUMN error TEXT")
@@ -172,31 +184,33 @@ class LabelStore:
 
     def accuracy(self, limit: int | None = None) -> dict[str, float | int | None]:
         """Agreement of stored labels with the true preference (the segments' ground-truth returns,
-        known for simulated queries): the VLM's or a human's label accuracy."""
-        from services.bus import trend_pb2 as pb
-        from trend_core.teacher import rational_label
-
-        sql = ("SELECT l.choice, q.payload FROM labels l JOIN queries q ON q.id = l.query_id ORDER BY l.seq DESC"
-               + (f" LIMIT {int(limit)}" if limit else ""))
+        known for simulated queries): the VLM's or a human's label accuracy. Over all labels the
+        tally is kept incrementally (labels never change once stored), so the labeller's status
+        can ask every second without re-reading every query."""
+        if limit:
+            sql, args = ("SELECT l.seq, l.choice, q.payload FROM labels l JOIN queries q ON q.id = l.query_id "
+                         "ORDER BY l.seq DESC LIMIT ?"), (int(limit),)
+            tally = {"seq": 0, "checked": 0, "decided": 0, "correct": 0, "nopref": 0}
+        else:
+            tally = self._tally
+            sql, args = ("SELECT l.seq, l.choice, q.payload FROM labels l JOIN queries q ON q.id = l.query_id "
+                         "WHERE l.seq > ? ORDER BY l.seq"), (tally["seq"],)
         with self._lock:
-            rows = self._db.execute(sql).fetchall()
-        decided = correct = nopref = 0
-        for choice, payload in rows:
+            rows = self._db.execute(sql, args).fetchall()
+        for seq, choice, payload in rows:
+            tally["seq"] = max(tally["seq"], seq)
+            tally["checked"] += 1
             if choice == pb.PreferenceLabel.NO_PREFERENCE:
-                nopref += 1
+                tally["nopref"] += 1
                 continue
-            q = pb.PreferenceQuery()
-            q.ParseFromString(payload)
-            r0 = np.frombuffer(q.seg0.rewards.data, "<f4").sum()
-            r1 = np.frombuffer(q.seg1.rewards.data, "<f4").sum()
-            truth = float(rational_label(np.array([r0]), np.array([r1]))[0])
-            if truth == 0.5:
+            truth = true_preference(payload)
+            if truth is None:
                 continue
-            y = {pb.PreferenceLabel.FIRST: 0.0, pb.PreferenceLabel.SECOND: 1.0}.get(choice, 0.5)
-            decided += 1
-            correct += int(y == truth)
-        return {"labels_checked": len(rows), "accuracy": correct / decided if decided else None,
-                "no_preference": nopref}
+            tally["decided"] += 1
+            tally["correct"] += int(choice == (pb.PreferenceLabel.SECOND if truth else pb.PreferenceLabel.FIRST))
+        return {"labels_checked": tally["checked"],
+                "accuracy": tally["correct"] / tally["decided"] if tally["decided"] else None,
+                "no_preference": tally["nopref"]}
 
     def labels_since(self, seq: int, limit: int = 100_000) -> list[StoredLabel]:
         with self._lock:

@@ -10,9 +10,7 @@ Loop (single thread; Zenoh callbacks only enqueue):
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import queue
 import signal
 import time
@@ -29,7 +27,7 @@ from services.config import ServiceConfig
 from trend_core.driver import load_demos
 from trend_core.envs import MetaWorldEnv
 from trend_core.learner import TrendLearner, resolve_device
-from trend_core.runfolder import RunFolder
+from trend_core.runfolder import RunFolder, write_json_atomic
 
 
 class LearnerService:
@@ -62,8 +60,7 @@ class LearnerService:
         self.last_publish_update = -1
         self.stop_requested = False
         self.done = False
-        self.t_start = time.time()
-        self.incarnation = int(self.t_start * 1000)
+        self.incarnation = int(time.time() * 1000)
         self._ups_window: list[tuple[float, int]] = []
         self.status: dict = {}
 
@@ -412,6 +409,4 @@ class LearnerService:
             "segment_versions": {a: list(v) for a, v in self.seg_versions.items()},
             "label_seq": self.label_seq, "final": final, "done": self.done, "time": time.time(), **extra,
         }
-        tmp = self.run.path / "status.json.tmp"
-        tmp.write_text(json.dumps(self.status))
-        os.replace(tmp, self.run.path / "status.json")
+        write_json_atomic(self.run.path / "status.json", self.status)
