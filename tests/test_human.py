@@ -18,8 +18,9 @@ B = {"Authorization": "Bearer tok-bob"}
 
 
 @pytest.fixture
-def world(tmp_path):
-    lab = HumanLabeller(tmp_path, overlap=0.0, lease_s=2.0)
+def world(tmp_path, request):
+    # 2 s leases for the expiry test; a test may ask for longer ones (indirect parametrisation)
+    lab = HumanLabeller(tmp_path, overlap=0.0, lease_s=getattr(request, "param", 2.0))
     lab.start()
     learner = FakeLearner(lab.endpoint)
     learner.wait_connected()
@@ -94,6 +95,7 @@ def test_an_expired_lease_goes_to_the_next_annotator(world):
     assert httpx.post(lab.url + "/api/queries/100/label", headers=A, json={"choice": "left"}).status_code == 409
 
 
+@pytest.mark.parametrize("world", [60.0], indirect=True)  # bob's lease must outlive the restart
 def test_kill_9_right_after_a_2xx_loses_nothing_and_the_label_reaches_the_learner(world, tmp_path):
     lab, learner = world
     learner.sub.undeclare()  # the learner is "away": it must get the label after the restart
