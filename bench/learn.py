@@ -96,11 +96,14 @@ def main() -> None:
     p.add_argument("--steps", type=int)
     p.add_argument("--parallel", type=int)
     p.add_argument("--out", default=None)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra config override for every run (after the protocol's own)")
     args = p.parse_args()
     proto = dict(PROTOCOLS["quick" if args.quick else args.protocol])
     for k in ("methods", "seeds", "steps", "parallel"):
         if getattr(args, k):
             proto[k] = getattr(args, k)
+    proto["set"] = [*proto["set"], *args.set]
     out = Path(args.out or ROOT / "runs" / f"learn_{'quick' if args.quick else args.protocol}")
     out.mkdir(parents=True, exist_ok=True)
     grid = list(itertools.product(proto["methods"], proto["tasks"], proto["eps"], proto["seeds"]))

@@ -71,6 +71,12 @@ class RewardConfig(_Section):
     # the pair (at most one epoch old; costs nothing), "fresh" runs the peers on every minibatch
     # (one extra forward per model and step, ~1.3x the epoch time).
     peer_losses: Literal["cached", "fresh"] = "cached"
+    # What SAC sees: "std" rescales r_hat to unit standard deviation over the replay buffer at each
+    # relabel (beyond the paper). A Bradley-Terry model trained on noisy labels learns a small reward
+    # scale (std ~0.03 per step at eps = 0.4, ~0.2 at eps = 0), so SAC's entropy bonus outweighs it and
+    # the policy turns random; the scale carries no preference information, so it is removed.
+    # "none" feeds r_hat as is (PEBBLE).
+    normalize: Literal["none", "std"] = "none"
 
 
 class QueryConfig(_Section):

@@ -79,14 +79,14 @@ class TrendLearner:
         self.policy_version = 0
         self.last_round: RoundStats | None = None
         self.labels_seen: set[int] = set()
+        self.reward_norm = (0.0, 1.0)  # (shift, scale): SAC's reward = (r_hat - shift) / scale
 
     # ---- data in -------------------------------------------------------------------------
     def add_segment(self, seg: Segment) -> int:
         """Store a segment: its transitions go to replay (reward = current r_hat), itself to the pool."""
         h = seg.length
         obs, nxt = seg.obs[:-1], seg.obs[1:]
-        r_hat = self.reward_of(obs, seg.actions)
-        self.replay.add_batch(obs, seg.actions, nxt, r_hat, seg.terminals)
+        self.replay.add_batch(obs, seg.actions, nxt, self.policy_reward(obs, seg.actions), seg.terminals)
         self.env_steps += h
         if h == self.cfg.reward.segment_length:  # only full-length segments can be compared
             return self.pool.add(seg)
@@ -94,8 +94,14 @@ class TrendLearner:
 
     @torch.no_grad()
     def reward_of(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """r_hat: the ensemble-mean learned reward."""
         return self.ensemble.reward(torch.as_tensor(obs, device=self.device),
                                     torch.as_tensor(act, device=self.device)).cpu().numpy()
+
+    def policy_reward(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """The reward SAC trains on: r_hat, normalised when reward.normalize says so."""
+        shift, scale = self.reward_norm
+        return ((self.reward_of(obs, act) - shift) / scale).astype(np.float32)
 
     # ---- preference queries --------------------------------------------------------------
     def feedback_left(self) -> int:
@@ -175,10 +181,38 @@ class TrendLearner:
         self.reward_rounds += 1
         self.next_round_at = self.env_steps + self.cfg.reward.num_interact
         self.replay.relabel(self.reward_of)
+        if self.cfg.reward.normalize == "std" and len(self.replay):
+            r = self.replay.reward[: len(self.replay)]
+            self.reward_norm = (float(r.mean()), max(float(r.std()), 1e-6))
+            shift, scale = self.reward_norm
+            r -= shift
+            r /= scale
         if self.expert is not None:
-            self.expert.relabel(self.reward_of)
+            self.expert.relabel(self.policy_reward)
         self.last_round = stats
         return stats
+
+    @torch.no_grad()
+    def reward_quality(self, max_segments: int = 400) -> dict[str, float]:
+        """How well r_hat ranks the pool's segments by their true return (where the truth is known,
+        i.e. the scripted teacher): pairwise accuracy over all segment pairs, the correlation of
+        predicted with true segment returns, and r_hat's per-step scale (std). Its own RNG, so it
+        never changes a run's course."""
+        ids = self.pool.ids()
+        if len(ids) < 2:
+            return {}
+        rng = np.random.default_rng([self.cfg.train.seed, self.reward_rounds, 99])
+        ids = rng.choice(ids, min(len(ids), max_segments), replace=False)
+        true = np.array([self.pool.get(int(i)).true_return for i in ids])
+        obs, act = self.pool.stack(ids)
+        pred = self.reward_of(obs.reshape(-1, self.obs_dim), act.reshape(-1, self.act_dim)).reshape(len(ids), -1)
+        step_std = float(pred.std())
+        pred = pred.sum(1)
+        dt, dp = true[:, None] - true[None, :], pred[:, None] - pred[None, :]
+        strict = np.triu(dt != 0, 1)
+        acc = float(((dt > 0) == (dp > 0))[strict].mean()) if strict.any() else float("nan")
+        corr = float(np.corrcoef(true, pred)[0, 1]) if true.std() > 0 and pred.std() > 0 else float("nan")
+        return {"reward_true_pair_acc": acc, "reward_true_corr": corr, "reward_std": step_std}
 
     def skip_round(self) -> None:
         """No labels arrived this round: try again after the next interval."""
@@ -245,6 +279,7 @@ class TrendLearner:
             "counters": {k: getattr(self, k) for k in (
                 "env_steps", "reward_rounds", "feedback_used", "queries_asked", "next_query_id",
                 "next_round_at", "policy_version")},
+            "reward_norm": self.reward_norm,
             "pending": dict(self.pending), "late": dict(self.late), "labels_seen": sorted(self.labels_seen),
         }
 
@@ -262,3 +297,4 @@ class TrendLearner:
         self.pending = dict(s["pending"])
         self.late = dict(s["late"])
         self.labels_seen = set(s["labels_seen"])
+        self.reward_norm = tuple(s.get("reward_norm", (0.0, 1.0)))

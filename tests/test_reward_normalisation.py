@@ -1,0 +1,99 @@
+"""reward.normalize = "std": SAC sees r_hat rescaled to unit std over replay; the ranking is kept."""
+
+import numpy as np
+import pytest
+
+from trend_core.config import load_config
+from trend_core.learner import TrendLearner
+from trend_core.segments import Segment
+
+OBS, ACT, H = 6, 2, 10
+
+
+def _learner(normalize: str) -> TrendLearner:
+    cfg = load_config(environ={}, overrides={
+        "reward": {"hidden": 16, "segment_length": H, "reward_batch": 8, "max_feedback": 64, "epochs": 2,
+                   "normalize": normalize},
+        "sac": {"hidden": 16, "batch_size": 8, "seed_steps": 0}, "bc": {"enabled": False},
+        "train": {"device": "cpu"}})
+    return TrendLearner(cfg, OBS, ACT)
+
+
+def _segment(rng: np.random.Generator, episode: int) -> Segment:
+    return Segment(obs=rng.normal(size=(H + 1, OBS)).astype(np.float32),
+                   actions=rng.uniform(-1, 1, (H, ACT)).astype(np.float32),
+                   rewards=rng.normal(size=H).astype(np.float32), successes=np.zeros(H, bool),
+                   terminals=np.zeros(H, bool), episode=episode)
+
+
+def _one_round(lrn: TrendLearner, rng: np.random.Generator) -> None:
+    for e in range(6):
+        lrn.add_segment(_segment(rng, e))
+    queries = lrn.make_queries()
+    lrn.add_labels({q.query_id: float(rng.integers(0, 2)) for q in queries})
+    lrn.train_reward()
+
+
+def test_std_normalisation_gives_sac_unit_std_rewards_with_the_same_ranking():
+    rng = np.random.default_rng(0)
+    lrn = _learner("std")
+    _one_round(lrn, rng)
+    n = len(lrn.replay)
+    r = lrn.replay.reward[:n]
+    assert abs(r.mean()) < 1e-4 and r.std() == pytest.approx(1.0, rel=1e-3)
+    raw = lrn.reward_of(lrn.replay.obs[:n], lrn.replay.act[:n])
+    shift, scale = lrn.reward_norm
+    assert scale == pytest.approx(raw.std(), rel=1e-4) and shift == pytest.approx(raw.mean(), abs=1e-5)
+    np.testing.assert_allclose(r, (raw - shift) / scale, rtol=1e-4, atol=1e-5)
+    assert np.array_equal(np.argsort(r), np.argsort(raw))
+
+
+def test_new_transitions_get_the_current_normalisation_and_it_survives_a_checkpoint():
+    rng = np.random.default_rng(1)
+    lrn = _learner("std")
+    _one_round(lrn, rng)
+    seg = _segment(rng, 99)
+    before = len(lrn.replay)
+    lrn.add_segment(seg)
+    shift, scale = lrn.reward_norm
+    expected = (lrn.reward_of(seg.obs[:-1], seg.actions) - shift) / scale
+    np.testing.assert_allclose(lrn.replay.reward[before:before + H], expected, rtol=1e-5, atol=1e-6)
+    back = _learner("std")
+    back.load_state_dict(lrn.state_dict())
+    assert back.reward_norm == lrn.reward_norm != (0.0, 1.0)
+
+
+def test_without_normalisation_sac_sees_r_hat_itself():
+    rng = np.random.default_rng(2)
+    lrn = _learner("none")
+    _one_round(lrn, rng)
+    n = len(lrn.replay)
+    assert lrn.reward_norm == (0.0, 1.0)
+    np.testing.assert_allclose(lrn.replay.reward[:n], lrn.reward_of(lrn.replay.obs[:n], lrn.replay.act[:n]),
+                               rtol=1e-6)
+
+
+def _train_on_truth(flip: bool) -> dict[str, float]:
+    """Segments whose true reward is obs[:, 0]; labels from the true returns (or always reversed)."""
+    rng = np.random.default_rng(3)
+    lrn = _learner("none")
+    for e in range(30):
+        seg = _segment(rng, e)
+        seg.rewards = seg.obs[:-1, 0].copy()
+        lrn.add_segment(seg)
+    for _ in range(6):
+        queries = lrn.make_queries()
+        r0 = np.array([lrn.pool.get(q.seg0).true_return for q in queries])
+        r1 = np.array([lrn.pool.get(q.seg1).true_return for q in queries])
+        y = (r1 > r0).astype(float)
+        lrn.add_labels({q.query_id: float(1 - v if flip else v) for q, v in zip(queries, y, strict=True)})
+        lrn.reward_trainer.train_round(lrn.prefs, epochs=10, early_stop_acc=1.0)
+        lrn.reward_rounds += 1
+    return lrn.reward_quality()
+
+
+def test_reward_quality_measures_ranking_against_the_true_returns():
+    good, bad = _train_on_truth(flip=False), _train_on_truth(flip=True)
+    assert good["reward_true_pair_acc"] > 0.65 and good["reward_true_corr"] > 0.5
+    assert bad["reward_true_pair_acc"] < 0.35 and bad["reward_true_corr"] < -0.5
+    assert good["reward_std"] > 0
