@@ -10,7 +10,7 @@ Methods (the paper's Figures 2, 3 and 5):
   bc            BC pretraining on the demos only, no online RL
 
     python bench/learn.py --quick                                   # < 1 minute, smoke-sized
-    python bench/learn.py --protocol cpu                            # README's CPU protocol (~60-90 min)
+    python bench/learn.py --protocol cpu                            # README's CPU protocol (~45 min)
     python bench/learn.py --protocol gpu                            # the paper's settings, for a GPU
 """
 
@@ -37,11 +37,18 @@ METHODS: dict[str, list[str]] = {
 }
 
 PROTOCOLS = {
-    # 2-core CPU: Button-Press, eps 0.4, 1 demo; 20k env steps, 100 queries every 2k steps (1,000 labels),
-    # batch 256 with bf16 autocast; runs two at a time, one torch thread each.
-    "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1],
-            "methods": ["trend", "pebble", "bc"], "steps": 20_000, "parallel": 2,
-            "set": ["train.torch_threads=1", "train.eval_every=5000"]},
+    # 2-core CPU: Button-Press, eps 0.4, 1 demo, 15k env steps. The first 5k act with the BC policy
+    # (PEBBLE's first feedback also comes after 10k seed + unsupervised steps), then 200 queries every
+    # 2.5k steps (800 labels). Two choices for the short budget, applied to every method alike (see
+    # README): SAC's initial temperature 0.01 instead of PEBBLE's 0.1, which at alpha_lr 1e-4 would keep
+    # the entropy bonus above r_hat's scale for the whole run; and co-teaching's keep-rate warm-up
+    # (1 -> gamma over the first 10 epochs) so untrained models do not select at random.
+    # Batch 256 with bf16 autocast; two runs at a time, one torch thread each.
+    "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2],
+            "methods": ["trend", "pebble", "bc"], "steps": 15_000, "parallel": 2,
+            "set": ["train.torch_threads=1", "train.eval_every=2500", "sac.seed_steps=5000",
+                    "reward.num_interact=2500", "reward.reward_batch=200", "reward.max_feedback=800",
+                    "sac.init_temperature=0.01", "reward.warmup_epochs=10"]},
     # The paper's settings as far as it states them (PEBBLE's otherwise): 1M steps, batch 512, fp32,
     # 100 queries every 5k steps; all three tasks and noise levels, five seeds.
     "gpu": {"config": "configs/button-press.toml", "tasks": ["button-press-v3", "drawer-open-v3", "hammer-v3"],
@@ -84,7 +91,8 @@ def summarise(run: dict, budgets: list[int]) -> dict:
         succ) else None)
     clean = [c for _, c in data["clean"]]
     return {**run, "final_success": float(succ[-1]) if len(succ) else None, "success_at": at, "auc": auc,
-            "clean_ratio": float(np.mean(clean)) if clean else None}
+            "clean_ratio": float(np.mean(clean)) if clean else None,
+            "clean_ratio_last": float(clean[-1]) if clean else None}
 
 
 def main() -> None:
@@ -127,7 +135,8 @@ def main() -> None:
             "auc_mean": float(np.mean([r["auc"] for r in g if r["auc"] is not None])),
             "success_at_mean": {b: float(np.mean([r["success_at"][b] for r in g if r["success_at"][b] is not None]))
                                 for b in map(str, budgets)},
-            "clean_ratio_mean": float(np.mean(cr)) if cr else None}
+            "clean_ratio_mean": float(np.mean(cr)) if cr else None,
+            "clean_ratio_last_mean": float(np.mean([r["clean_ratio_last"] for r in g])) if cr else None}
     print(f"\n{'task':16s} {'eps':4s} {'method':13s} {'final success':>16s} {'AUC':>6s} {'clean':>6s}")
     for t, per_eps in table.items():
         for e, per_m in per_eps.items():
