@@ -77,6 +77,10 @@ class RewardConfig(_Section):
     # the policy turns random; the scale carries no preference information, so it is removed.
     # "none" feeds r_hat as is (PEBBLE).
     normalize: Literal["none", "std"] = "none"
+    # Beyond the paper: start every round from freshly initialised models (new seeds per round) and
+    # train on all labels so far. Models carried across rounds select the pairs that agree with what
+    # they already learned; fresh ones (with warmup_epochs) judge each round's data anew.
+    reinit_each_round: bool = False
 
 
 class QueryConfig(_Section):

@@ -74,6 +74,7 @@ class RewardTrainer:
         self.device = device
         self.selector = Selector(cfg)
         self.opts = [torch.optim.Adam(m.parameters(), lr=cfg.lr) for m in ensemble.members]
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.epochs_done = 0
         self._cache = np.full((len(ensemble), 0), np.nan, np.float32)  # last P[s1 > s0] per model and pair
@@ -88,11 +89,14 @@ class RewardTrainer:
         epochs = self.cfg.epochs if epochs is None else epochs
         early = self.cfg.early_stop_acc if early_stop_acc is None else early_stop_acc
         self.selector.start_round()
+        if self.cfg.reinit_each_round:
+            self._reinitialise()
         stats = RoundStats()
         for epoch in range(epochs):
             # The selector's warm-up counts epochs over the whole run, not per round: only a
-            # model that has not yet learned anything should train on every pair.
-            ep = self.train_epoch(data, self.epochs_done)
+            # model that has not yet learned anything should train on every pair (with fresh
+            # models each round, that is every round's first epochs).
+            ep = self.train_epoch(data, epoch if self.cfg.reinit_each_round else self.epochs_done)
             self.epochs_done += 1
             stats.epochs = epoch + 1
             stats.train_acc, stats.loss, stats.selected_frac = ep["acc"], ep["loss"], ep["selected_frac"]
@@ -102,6 +106,19 @@ class RewardTrainer:
         valid = [c for c in stats.epoch_clean_ratio if c == c]
         stats.clean_ratio = float(np.mean(valid)) if valid else float("nan")
         return stats
+
+    def _reinitialise(self) -> None:
+        """Fresh weights (seeded by run seed, round and member), fresh optimisers, empty peer cache;
+        the global torch RNG is left as it was, so the rest of the run is unaffected."""
+        cuda = [self.device.index or 0] if self.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=cuda):
+            for i, m in enumerate(self.ensemble.members):
+                torch.manual_seed(self.seed * 1_000_003 + self.selector.rounds * 1000 + i)
+                for layer in m.modules():
+                    if isinstance(layer, torch.nn.Linear):
+                        layer.reset_parameters()
+        self.opts = [torch.optim.Adam(m.parameters(), lr=self.cfg.lr) for m in self.ensemble.members]
+        self._cache[:] = np.nan
 
     def train_epoch(self, data: PreferenceDataset, epoch: int) -> dict[str, float]:
         n, bs, k_models = len(data), self.cfg.batch_size, len(self.ensemble)

@@ -1,0 +1,61 @@
+"""reward.reinit_each_round: every round starts from fresh, seeded models; the warm-up restarts."""
+
+import numpy as np
+import torch
+
+from trend_core.config import RewardConfig
+from trend_core.reward import RewardEnsemble
+from trend_core.reward_training import PreferenceDataset, RewardTrainer
+
+OBS, ACT, H = 5, 2, 8
+
+
+def _data(n: int = 64, seed: int = 0) -> PreferenceDataset:
+    rng = np.random.default_rng(seed)
+    d = PreferenceDataset(OBS, ACT, H, n)
+    obs = rng.normal(size=(n, 2, H, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (n, 2, H, ACT)).astype(np.float32)
+    y = (obs[:, 1, :, 0].sum(1) > obs[:, 0, :, 0].sum(1)).astype(np.float32)
+    d.add(obs, act, y, y)
+    return d
+
+
+def _trainer(reinit: bool, warmup: int = 0) -> RewardTrainer:
+    cfg = RewardConfig(hidden=16, batch_size=16, epochs=2, selector="tri", reinit_each_round=reinit,
+                       warmup_epochs=warmup, early_stop_acc=1.0)
+    ens = RewardEnsemble(OBS, ACT, 3, 16, 2, seed=0)
+    return RewardTrainer(ens, cfg, torch.device("cpu"), seed=0)
+
+
+def _weights(t: RewardTrainer) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in t.ensemble.parameters()]
+
+
+def test_each_round_starts_from_fresh_weights_and_the_same_seed_gives_the_same_models():
+    data = _data()
+    a, b = _trainer(True), _trainer(True)
+    for t in (a, b):
+        t.train_round(data)
+        t.train_round(data)
+    assert all(torch.equal(x, y) for x, y in zip(_weights(a), _weights(b), strict=True))
+    carried = _trainer(False)
+    carried.train_round(data)
+    carried.train_round(data)
+    assert not all(torch.equal(x, y) for x, y in zip(_weights(a), _weights(carried), strict=True))
+
+
+def test_reinitialising_leaves_the_global_torch_rng_alone():
+    t = _trainer(True)
+    before = torch.get_rng_state()
+    t.train_round(_data())
+    assert torch.equal(before, torch.get_rng_state())
+
+
+def test_the_keep_rate_warm_up_restarts_with_fresh_models():
+    data = _data()
+    fresh, carried = _trainer(True, warmup=2), _trainer(False, warmup=2)
+    for t in (fresh, carried):
+        t.train_round(data, epochs=2)
+    # Second round, first epoch: fresh models keep every pair again, carried ones are past the ramp.
+    assert fresh.train_round(data, epochs=1).selected_frac == 1.0
+    assert carried.train_round(data, epochs=1).selected_frac < 0.7
