@@ -8,9 +8,10 @@ Methods (the paper's Figures 2, 3 and 5):
   self          self-teaching + demos + BC regulariser (ablation)
   trend-nodemo  tri-teaching, no demos, no BC
   bc            BC pretraining on the demos only, no online RL
+  oracle        SAC + BC on the simulator's true reward, no labels (the ceiling for any labeller)
 
     python bench/learn.py --quick                                   # < 1 minute, smoke-sized
-    python bench/learn.py --protocol cpu                            # README's CPU protocol (~45 min)
+    python bench/learn.py --protocol cpu                            # README's CPU protocol (~50 min)
     python bench/learn.py --protocol gpu                            # the paper's settings, for a GPU
 """
 
@@ -34,21 +35,23 @@ METHODS: dict[str, list[str]] = {
     "self": ["reward.selector=self", "bc.enabled=true"],
     "trend-nodemo": ["reward.selector=tri", "bc.enabled=false"],
     "bc": ["train.online=false"],
+    "oracle": ["train.oracle_reward=true", "bc.enabled=true"],
 }
 
 PROTOCOLS = {
-    # 2-core CPU: Button-Press, eps 0.4, 1 demo, 15k env steps. The first 5k act with the BC policy
+    # 2-core CPU: Button-Press, eps 0.4, 1 demo, 20k env steps. The first 5k act with the BC policy
     # (PEBBLE's first feedback also comes after 10k seed + unsupervised steps), then 200 queries every
-    # 2.5k steps (800 labels). Two choices for the short budget, applied to every method alike (see
+    # 2.5k steps (1,200 labels). Choices for the short budget, applied to every method alike (see
     # README): SAC's initial temperature 0.01 instead of PEBBLE's 0.1, which at alpha_lr 1e-4 would keep
-    # the entropy bonus above r_hat's scale for the whole run; and co-teaching's keep-rate warm-up
-    # (1 -> gamma over the first 10 epochs) so untrained models do not select at random.
+    # the entropy bonus above r_hat's scale for the whole run; fresh reward models every round, so
+    # models do not select the pairs that confirm what they learned before; and co-teaching's keep-rate
+    # warm-up (1 -> gamma over each round's first 10 epochs) so untrained models do not select at random.
     # Batch 256 with bf16 autocast; two runs at a time, one torch thread each.
     "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2],
-            "methods": ["trend", "pebble", "bc"], "steps": 15_000, "parallel": 2,
+            "methods": ["trend", "pebble", "bc"], "steps": 20_000, "parallel": 2,
             "set": ["train.torch_threads=1", "train.eval_every=2500", "sac.seed_steps=5000",
-                    "reward.num_interact=2500", "reward.reward_batch=200", "reward.max_feedback=800",
-                    "sac.init_temperature=0.01", "reward.warmup_epochs=10"]},
+                    "reward.num_interact=2500", "reward.reward_batch=200", "reward.max_feedback=1200",
+                    "sac.init_temperature=0.01", "reward.reinit_each_round=true", "reward.warmup_epochs=10"]},
     # The paper's settings as far as it states them (PEBBLE's otherwise): 1M steps, batch 512, fp32,
     # 100 queries every 5k steps; all three tasks and noise levels, five seeds.
     "gpu": {"config": "configs/button-press.toml", "tasks": ["button-press-v3", "drawer-open-v3", "hammer-v3"],

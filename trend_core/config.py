@@ -150,6 +150,9 @@ class TrainConfig(_Section):
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     torch_threads: int = Field(0, ge=0)  # 0: leave torch's default
     online: bool = True  # False: BC pretraining only (the paper's "BC" baseline)
+    # True: SAC trains on the simulator's own reward and no preference is ever asked - the ceiling
+    # any labeller's learned reward could reach on the same budget (a benchmark reference, not TREND).
+    oracle_reward: bool = False
     seed_actions: Literal["auto", "random", "policy"] = "auto"  # auto: BC policy if demos, else random
     checkpoint_keep: int = Field(2, ge=1)
 

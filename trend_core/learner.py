@@ -86,7 +86,8 @@ class TrendLearner:
         """Store a segment: its transitions go to replay (reward = current r_hat), itself to the pool."""
         h = seg.length
         obs, nxt = seg.obs[:-1], seg.obs[1:]
-        self.replay.add_batch(obs, seg.actions, nxt, self.policy_reward(obs, seg.actions), seg.terminals)
+        reward = seg.rewards if self.cfg.train.oracle_reward else self.policy_reward(obs, seg.actions)
+        self.replay.add_batch(obs, seg.actions, nxt, reward, seg.terminals)
         self.env_steps += h
         if h == self.cfg.reward.segment_length:  # only full-length segments can be compared
             return self.pool.add(seg)
@@ -108,8 +109,8 @@ class TrendLearner:
         return self.cfg.reward.max_feedback - self.queries_asked
 
     def wants_queries(self) -> bool:
-        return (self.env_steps >= self.next_round_at and self.feedback_left() > 0 and len(self.pool) >= 2
-                and not self.pending)
+        return (not self.cfg.train.oracle_reward and self.env_steps >= self.next_round_at
+                and self.feedback_left() > 0 and len(self.pool) >= 2 and not self.pending)
 
     def make_queries(self) -> list[Query]:
         """Pairs to label this round (uniform the first round, disagreement afterwards)."""
@@ -232,7 +233,8 @@ class TrendLearner:
         return losses
 
     def ready_to_update(self) -> bool:
-        return self.env_steps >= self.cfg.sac.seed_steps and self.reward_rounds > 0 and len(self.replay) > 0
+        has_reward = self.reward_rounds > 0 or self.cfg.train.oracle_reward
+        return self.env_steps >= self.cfg.sac.seed_steps and has_reward and len(self.replay) > 0
 
     def alpha_demo(self) -> float:
         bc = self.cfg.bc
