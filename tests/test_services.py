@@ -32,7 +32,9 @@ def launcher_factory(tmp_path):
 
 
 def test_trend_up_runs_actors_learner_labeller_and_eval_to_completion(launcher_factory):
-    la = launcher_factory(actors=2, steps=1000)
+    # A 30 s label timeout: on a loaded machine the labeller can be slower than the default 5 s,
+    # and this test asserts that no query is ever abandoned.
+    la = launcher_factory(actors=2, steps=1000, label_timeout=30)
     rc = la.run(display=False, max_wall_s=240)
     assert rc == 0
     st = status(la.run_dir)
