@@ -11,7 +11,7 @@ Methods (the paper's Figures 2, 3 and 5):
   oracle        SAC + BC on the simulator's true reward, no labels (the ceiling for any labeller)
 
     python bench/learn.py --quick                                   # < 1 minute, smoke-sized
-    python bench/learn.py --protocol cpu                            # README's CPU protocol (~50 min)
+    python bench/learn.py --protocol cpu                            # README's CPU protocol (~35 min)
     python bench/learn.py --protocol gpu                            # the paper's settings, for a GPU
 """
 
