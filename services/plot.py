@@ -67,7 +67,8 @@ def plot_runs(runs: list[Path], out: Path, group_by: str = "run") -> dict:
     ax2.set(xlabel="env steps", ylabel="clean labels trained on (%)", title="Clean-label ratio")
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # a panel with no curve (BC/oracle: no labels) has no legend
+            ax.legend(fontsize=8)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)

@@ -101,8 +101,11 @@ class TrendLearner:
 
     def policy_reward(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """The reward SAC trains on: r_hat, normalised when reward.normalize says so."""
+        return self._normalised(self.reward_of(obs, act))
+
+    def _normalised(self, r_hat: np.ndarray) -> np.ndarray:
         shift, scale = self.reward_norm
-        return ((self.reward_of(obs, act) - shift) / scale).astype(np.float32)
+        return ((r_hat - shift) / scale).astype(np.float32)
 
     # ---- preference queries --------------------------------------------------------------
     def feedback_left(self) -> int:
@@ -185,9 +188,7 @@ class TrendLearner:
         if self.cfg.reward.normalize == "std" and len(self.replay):
             r = self.replay.reward[: len(self.replay)]
             self.reward_norm = (float(r.mean()), max(float(r.std()), 1e-6))
-            shift, scale = self.reward_norm
-            r -= shift
-            r /= scale
+            r[:] = self._normalised(r)
         if self.expert is not None:
             self.expert.relabel(self.policy_reward)
         self.last_round = stats
