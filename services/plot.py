@@ -22,13 +22,15 @@ def load_run(run: Path) -> dict:
     if (run / "eval.csv").exists():
         with open(run / "eval.csv") as f:
             evals = [(int(r["env_steps"]), float(r["success_rate"])) for r in csv.DictReader(f)]
-    clean = []
+    clean, clean_last_epoch = [], []
     if (run / "metrics.jsonl").exists():
         for line in (run / "metrics.jsonl").read_text().splitlines():
             rec = json.loads(line)
             if rec.get("kind") == "reward" and rec.get("clean_ratio") is not None:
                 clean.append((int(rec["env_steps"]), float(rec["clean_ratio"])))
-    return {"config": cfg, "eval": evals, "clean": clean}
+                if rec.get("clean_ratio_last_epoch") is not None:
+                    clean_last_epoch.append((int(rec["env_steps"]), float(rec["clean_ratio_last_epoch"])))
+    return {"config": cfg, "eval": evals, "clean": clean, "clean_last_epoch": clean_last_epoch}
 
 
 def _mean_std(curves: list[list[tuple[int, float]]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

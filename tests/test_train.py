@@ -58,7 +58,7 @@ checkpoint_every = 200
     kinds = {r["kind"] for r in folder.read_metrics()}
     assert {"bc_pretrain", "eval", "reward", "train"} <= kinds
     rounds = folder.read_metrics("reward")
-    assert all(0 <= r["clean_ratio"] <= 1 for r in rounds)
+    assert all(0 <= r["clean_ratio"] <= 1 and 0 <= r["clean_ratio_last_epoch"] <= 1 for r in rounds)
     assert folder.latest_checkpoint() is not None
     assert (run / "eval.csv").read_text().startswith("env_steps,success_rate,mean_return")
     assert json.loads((run / "config.json").read_text())["reward"]["num_interact"] == 200

@@ -60,6 +60,7 @@ def reward_round(learner: TrendLearner, teacher: ScriptedTeacher) -> dict[str, f
     return {"queries": len(queries), "label_noise": float((lab.y[decided] != lab.y_true[decided]).mean()),
             "reward_epochs": stats.epochs, "reward_acc": stats.train_acc, "reward_loss": stats.loss,
             "selected_frac": stats.selected_frac, "clean_ratio": stats.clean_ratio,
+            "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
             "labels_total": len(learner.prefs), **learner.reward_quality()}
 
 

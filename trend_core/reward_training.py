@@ -66,6 +66,11 @@ class RoundStats:
     clean_ratio: float = float("nan")  # share of trained-on targets that agree with the truth
     epoch_clean_ratio: list[float] = field(default_factory=list)
 
+    @property
+    def clean_ratio_last_epoch(self) -> float:
+        """The last epoch's clean ratio: what the selection settles at once any warm-up is over."""
+        return self.epoch_clean_ratio[-1] if self.epoch_clean_ratio else float("nan")
+
 
 class RewardTrainer:
     def __init__(self, ensemble: RewardEnsemble, cfg: RewardConfig, device: torch.device, seed: int = 0):

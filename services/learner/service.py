@@ -394,7 +394,8 @@ class LearnerService:
         self.run.log("reward", env_steps=lrn.env_steps, round=lrn.reward_rounds, labels_new=labels_new,
                      abandoned=abandoned, wait_s=now - self.round_started, reward_epochs=stats.epochs,
                      reward_acc=stats.train_acc, reward_loss=stats.loss, selected_frac=stats.selected_frac,
-                     clean_ratio=stats.clean_ratio, labels_total=len(lrn.prefs), **lrn.reward_quality())
+                     clean_ratio=stats.clean_ratio, clean_ratio_last_epoch=stats.clean_ratio_last_epoch,
+                     labels_total=len(lrn.prefs), **lrn.reward_quality())
 
     # ---- status ------------------------------------------------------------------------
     def _write_status(self, final: bool = False, **extra) -> None:
