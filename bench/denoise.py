@@ -9,8 +9,15 @@ for the same fixed number of epochs (no early stop). Reports, per selector and e
 
 The baseline is ``none`` (PEBBLE: no selection), trained in the same run.
 
+``--checkpoint`` replaces the synthetic pool with a run's own labelled pairs (what its teacher said
+and the truth, from a `trend train` / `trend up` checkpoint): each selector trains fresh models on
+exactly those labels with the run's reward settings, and the held-out score becomes how well r_hat
+ranks the run's segment pool by true return. It answers "what would another selector have made of
+the labels this run actually got".
+
     python bench/denoise.py --quick         # < 1 minute
     python bench/denoise.py                 # the full protocol (see README)
+    python bench/denoise.py --checkpoint runs/x/checkpoints/ckpt_000015000.pt --variants none tri
 """
 
 from __future__ import annotations
@@ -29,8 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from trend_core.config import RewardConfig, TeacherConfig  # noqa: E402
 from trend_core.demos import rollout_expert  # noqa: E402
 from trend_core.envs import MetaWorldEnv  # noqa: E402
-from trend_core.reward import RewardEnsemble  # noqa: E402
+from trend_core.reward import RewardEnsemble, ranking_agreement  # noqa: E402
 from trend_core.reward_training import PreferenceDataset, RewardTrainer  # noqa: E402
+from trend_core.runfolder import RunFolder  # noqa: E402
 from trend_core.teacher import ScriptedTeacher, rational_label  # noqa: E402
 
 # Selector variants: the paper's four, and the options beyond the paper (same keys as the config).
@@ -44,6 +52,7 @@ VARIANTS: dict[str, dict] = {
     # judge each pair by the model that never trains on it (no memorised noisy labels), P >= 0.3
     "tri+holdout": {"selector": "tri", "holdout": True, "keep_threshold": 0.3},
     "tri+warmup": {"selector": "tri", "warmup_epochs": 5},
+    "tri+warmup+g0.5": {"selector": "tri", "warmup_epochs": 5, "gamma": 0.5},
     "tri+auto": {"selector": "tri", "gamma_auto": True, "warmup_epochs": 2},
     "tri+agree": {"selector": "tri", "agree": True},
     "tri+flip": {"selector": "tri", "flip_confident": 0.9, "warmup_epochs": 2},
@@ -128,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--task", default="hammer-v3")
     p.add_argument("--pairs", type=int, default=2000)
     p.add_argument("--heldout", type=int, default=2000)
-    p.add_argument("--epochs", type=int, default=15)
+    p.add_argument("--epochs", type=int, help="epochs per selector (default 15; with --checkpoint the run's)")
     p.add_argument("--hidden", type=int, default=256)
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--episodes-per-kind", type=int, default=15)
@@ -137,7 +146,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     p.add_argument("--plot", default="bench/results/denoise.png")
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--checkpoint", help="train on this run checkpoint's labelled pairs instead (see above)")
+    p.add_argument("--first", type=int, help="with --checkpoint: only the first N labelled pairs")
     args = p.parse_args(argv)
+    if args.checkpoint:
+        return main_checkpoint(args)
+    args.epochs = args.epochs or 15
     if args.quick:
         args.pairs, args.heldout, args.epochs, args.hidden, args.seeds, args.episodes_per_kind = \
             500, 500, 6, 64, 1, 4
@@ -185,6 +199,66 @@ def main(argv: list[str] | None = None) -> dict:
     if "tri" in summary and "none" in summary:
         # ratio: tri's clean-label ratio over the no-selection baseline's at the highest noise.
         out["ratio"] = summary["tri"][top]["clean_ratio"] / summary["none"][top]["clean_ratio"]
+    print(json.dumps(out))
+    return out
+
+
+def main_checkpoint(args) -> dict:
+    """Every selector on one run's real labels: fresh models, the run's reward settings, the run's pool."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    ck = RunFolder.load_checkpoint(Path(args.checkpoint))
+    learner, run_reward = ck["learner"], dict(ck["config"]["reward"])
+    prefs = learner["prefs"]
+    n = len(prefs["y"]) if args.first is None else min(args.first, len(prefs["y"]))
+    if args.quick:
+        n, args.seeds = min(n, 300), 1
+    keep = (prefs["y"][:n] >= 0) & ~np.isnan(prefs["y_true"][:n])  # answered pairs whose truth is known
+    obs, act, y, y_true = (prefs[k][:n][keep] for k in ("obs", "act", "y", "y_true"))
+    if not len(y):
+        raise SystemExit(f"{args.checkpoint}: no labelled pairs with a known true preference")
+    epochs = 6 if args.quick else (args.epochs or run_reward["epochs"])
+    segs = learner["pool"]["segments"]
+    pick = np.random.default_rng(5).choice(len(segs), min(400, len(segs)), replace=False)
+    pool_obs = np.stack([segs[i].obs[:-1] for i in pick])
+    pool_act = np.stack([segs[i].actions for i in pick])
+    pool_true = np.array([segs[i].rewards.sum() for i in pick])
+    decided = y_true != 0.5
+    noise = float((y[decided] != y_true[decided]).mean())
+    print(f"{args.checkpoint}: {len(y)} labelled pairs, label noise {noise:.3f}, pool {len(pick)} segments, "
+          f"{epochs} epochs", file=sys.stderr)
+    summary: dict[str, dict] = {}
+    for v in args.variants:
+        runs = []
+        for seed in range(args.seeds):
+            # The run's own reward settings (early stop off so every variant trains as long), then the variant.
+            cfg = RewardConfig(**{**run_reward, "epochs": epochs, "early_stop_acc": 1.0, "bf16": not args.fp32,
+                                  "reinit_each_round": False, **VARIANTS[v]})
+            torch.manual_seed(seed)
+            ens = RewardEnsemble(obs.shape[-1], act.shape[-1], cfg.ensemble_size, cfg.hidden, cfg.layers, seed)
+            trainer = RewardTrainer(ens, cfg, torch.device("cpu"), seed)
+            data = PreferenceDataset(obs.shape[-1], act.shape[-1], obs.shape[2], len(y))
+            data.add(obs, act, y, y_true)
+            t = time.time()
+            stats = trainer.train_round(data)
+            with torch.no_grad():
+                pred = ens.reward(torch.as_tensor(pool_obs), torch.as_tensor(pool_act)).sum(-1).numpy()
+            rank_acc, _ = ranking_agreement(pool_true, pred)
+            runs.append({"clean_ratio": stats.clean_ratio, "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
+                         "pool_rank_acc": rank_acc, "epoch_clean_ratio": stats.epoch_clean_ratio})
+            print(f"seed={seed} {v:16s} clean={stats.clean_ratio:.3f} last-epoch={stats.clean_ratio_last_epoch:.3f} "
+                  f"pool-rank={rank_acc:.3f} ({time.time() - t:.1f}s)", file=sys.stderr)
+        summary[v] = {k: float(np.mean([r[k] for r in runs]))
+                      for k in ("clean_ratio", "clean_ratio_last_epoch", "pool_rank_acc")}
+        summary[v]["epoch_clean_ratio"] = np.mean([r["epoch_clean_ratio"] for r in runs], 0).round(4).tolist()
+    print(f"\n{'variant':16s} {'clean':>6s} {'last epoch':>11s} {'pool rank':>10s}", file=sys.stderr)
+    for v, r in summary.items():
+        print(f"{v:16s} {r['clean_ratio']:6.3f} {r['clean_ratio_last_epoch']:11.3f} {r['pool_rank_acc']:10.3f}",
+              file=sys.stderr)
+    out = {"bench": "denoise", "checkpoint": str(args.checkpoint), "pairs": int(len(y)), "label_noise": noise,
+           "epochs": epochs, "seeds": args.seeds, "variants": summary}
+    if "tri" in summary and "none" in summary:
+        out["ratio"] = summary["tri"]["clean_ratio"] / summary["none"]["clean_ratio"]
     print(json.dumps(out))
     return out
 

@@ -22,7 +22,7 @@ from trend_core.config import TrendConfig
 from trend_core.demos import Demos
 from trend_core.queries import SegmentPool, sample_queries
 from trend_core.replay import ReplayBuffer, concat_batches, expert_fraction, to_tensors
-from trend_core.reward import RewardEnsemble
+from trend_core.reward import RewardEnsemble, ranking_agreement
 from trend_core.reward_training import PreferenceDataset, RewardTrainer, RoundStats
 from trend_core.sac import SAC
 from trend_core.segments import Segment
@@ -209,11 +209,7 @@ class TrendLearner:
         obs, act = self.pool.stack(ids)
         pred = self.reward_of(obs.reshape(-1, self.obs_dim), act.reshape(-1, self.act_dim)).reshape(len(ids), -1)
         step_std = float(pred.std())
-        pred = pred.sum(1)
-        dt, dp = true[:, None] - true[None, :], pred[:, None] - pred[None, :]
-        strict = np.triu(dt != 0, 1)
-        acc = float(((dt > 0) == (dp > 0))[strict].mean()) if strict.any() else float("nan")
-        corr = float(np.corrcoef(true, pred)[0, 1]) if true.std() > 0 and pred.std() > 0 else float("nan")
+        acc, corr = ranking_agreement(true, pred.sum(1))
         return {"reward_true_pair_acc": acc, "reward_true_corr": corr, "reward_std": step_std}
 
     def skip_round(self) -> None:
@@ -253,7 +249,7 @@ class TrendLearner:
             critic_np = concat_batches(rb, eb) if cfg.bc.expert_in_critic else rb
             crit, e = to_tensors(critic_np, self.device), to_tensors(eb, self.device)
             actor_obs = crit["obs"][: bs - n_exp]
-            info = self.sac.update(crit, actor_obs, e["obs"], e["act"], cfg.bc.lambda_bc)
+            info = self.sac.update(crit, actor_obs, e["obs"], e["act"], cfg.bc.lambda_bc, cfg.bc.q_normalize)
         else:
             crit = to_tensors(rb, self.device)
             info = self.sac.update(crit, crit["obs"])

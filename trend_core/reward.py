@@ -7,6 +7,7 @@ Labels are stored as y = P(sigma_1 preferred) in {0, 0.5, 1}:
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -84,3 +85,15 @@ class RewardEnsemble(nn.Module):
     def preference_probs(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """P[sigma_1 > sigma_0] per member: (K, N). obs: (N, 2, H, obs_dim)."""
         return torch.stack([prob_second_preferred(segment_returns(m, obs, act)) for m in self.members])
+
+
+def ranking_agreement(true_returns: np.ndarray, pred_returns: np.ndarray) -> tuple[float, float]:
+    """How well predicted segment returns order segments like their true returns: the share of
+    segment pairs (with a strict true preference) ranked the same way, and the correlation."""
+    dt = true_returns[:, None] - true_returns[None, :]
+    dp = pred_returns[:, None] - pred_returns[None, :]
+    strict = np.triu(dt != 0, 1)
+    acc = float(((dt > 0) == (dp > 0))[strict].mean()) if strict.any() else float("nan")
+    ok = true_returns.std() > 0 and pred_returns.std() > 0
+    corr = float(np.corrcoef(true_returns, pred_returns)[0, 1]) if ok else float("nan")
+    return acc, corr
