@@ -90,3 +90,27 @@ def test_numpy_policy_used_by_actors_matches_the_torch_actor():
     np.testing.assert_allclose(npol._forward(obs)[1], log_std.numpy(), atol=1e-5)
     a = npol.sample(obs)
     assert a.shape == (5, 4) and np.abs(a).max() <= 1.0
+
+
+def _bc_distance_after_updates(q_scale: float, q_normalize: bool) -> float:
+    """BC distance to the demo action after 200 actor steps against a frozen critic scaled by q_scale."""
+    torch.manual_seed(0)
+    obs = torch.randn(64, 5)
+    demo_act = torch.full((64, 2), 0.7)
+    batch = {"obs": obs, "act": demo_act, "next_obs": obs, "reward": torch.zeros(64), "not_done": torch.ones(64)}
+    sac = SAC(5, 2, SACConfig(hidden=32, layers=2, critic_lr=1e-12, init_temperature=1e-6), torch.device("cpu"))
+    with torch.no_grad():  # the same critic landscape, q_scale times as tall
+        sac.critic.out.weight.mul_(q_scale)
+        sac.critic.out.bias.mul_(q_scale)
+    for _ in range(200):
+        sac.update(batch, obs, obs, demo_act, lambda_bc=4.0, q_normalize=q_normalize)
+    with torch.no_grad():
+        return float(bc_loss(sac.actor, obs, demo_act))
+
+
+def test_q_normalisation_makes_the_bc_weight_independent_of_the_reward_scale():
+    # Unnormalised, a 100x taller Q lets the RL term drown the BC term; normalised, the balance
+    # between the two is the same at either scale.
+    assert _bc_distance_after_updates(100.0, False) > 2 * _bc_distance_after_updates(1.0, False)
+    same = _bc_distance_after_updates(1.0, True), _bc_distance_after_updates(100.0, True)
+    assert same[1] == pytest.approx(same[0], rel=0.1)

@@ -138,6 +138,9 @@ class BCConfig(_Section):
     # Paper is silent on whether demo transitions also train the critic. Default: no, the
     # critic sees only replay data and demos act purely as the actor's BC regulariser.
     expert_in_critic: bool = False
+    # Beyond the paper (off): divide the SAC term by the batch's mean |Q| (TD3+BC's normalisation),
+    # so lambda_bc weighs the BC term against a unit-scale RL term whatever r_hat's scale is.
+    q_normalize: bool = False
 
 
 class TrainConfig(_Section):

@@ -1,6 +1,7 @@
 """Soft Actor-Critic with the behaviour-cloning regulariser of TREND (eqs. 6-7).
 
     L_actor = E_{s~replay}[ alpha * log pi(a|s) - min_i Q_i(s, a) ]  +  lambda_BC * E_{(s,a)~demos} ||mu(s) - a||^2
+    (bc.q_normalize, beyond the paper: the first term divided by E|min_i Q_i| as in TD3+BC)
     L_critic = sum_i E[(Q_i(s,a) - y)^2],  y = r_hat + gamma * not_done * (min_i Q'_i(s', a') - alpha * log pi(a'|s'))
     L_alpha = E[ -log_alpha * (log pi(a|s) + target_entropy) ]
 
@@ -125,9 +126,9 @@ class SAC:
 
     def update(self, critic_batch: dict[str, torch.Tensor], actor_obs: torch.Tensor,
                bc_obs: torch.Tensor | None = None, bc_act: torch.Tensor | None = None,
-               lambda_bc: float = 0.0) -> dict[str, float]:
+               lambda_bc: float = 0.0, q_normalize: bool = False) -> dict[str, float]:
         """One SAC(+BC) step. The critic trains on critic_batch, the actor's SAC term on actor_obs,
-        its BC term on (bc_obs, bc_act)."""
+        its BC term on (bc_obs, bc_act); q_normalize divides the SAC term by mean |Q| (no gradient)."""
         cfg = self.cfg
         info: dict[str, float] = {}
         with self._autocast():
@@ -149,10 +150,11 @@ class SAC:
                 logp = logp.float()
                 q_pi = self.critic(actor_obs, a).float().min(0).values
                 actor_loss = (self.alpha.detach() * logp - q_pi).mean()
-                total = actor_loss
+                q_scale = q_pi.detach().abs().mean().clamp(min=1e-3) if q_normalize else None
+                total = actor_loss if q_scale is None else actor_loss / q_scale
                 if bc_obs is not None and lambda_bc > 0 and len(bc_obs) > 0:
                     l_bc = bc_loss(self.actor, bc_obs, bc_act).float()
-                    total = actor_loss + lambda_bc * l_bc
+                    total = total + lambda_bc * l_bc
                     info["bc_loss"] = l_bc.item()
             self.actor_opt.zero_grad(set_to_none=True)
             total.backward()
@@ -162,6 +164,8 @@ class SAC:
             alpha_loss.backward()
             self.alpha_opt.step()
             info.update(actor_loss=actor_loss.item(), alpha=self.alpha.item(), entropy=-logp.mean().item())
+            if q_scale is not None:
+                info["q_scale"] = q_scale.item()
 
         if self.updates % cfg.target_update_every == 0:
             with torch.no_grad():
