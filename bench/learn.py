@@ -46,6 +46,7 @@ PROTOCOLS = {
     # the entropy bonus above r_hat's scale for the whole run; fresh reward models every round, so
     # models do not select the pairs that confirm what they learned before; and co-teaching's keep-rate
     # warm-up (1 -> gamma over each round's first 10 epochs) so untrained models do not select at random.
+    # (20 epochs with a 5-epoch warm-up trains on cleaner labels but did worse on success here: README.)
     # Batch 256 with bf16 autocast; two runs at a time, one torch thread each.
     "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2],
             "methods": ["trend", "pebble", "bc"], "steps": 20_000, "parallel": 2,
@@ -93,9 +94,12 @@ def summarise(run: dict, budgets: list[int]) -> dict:
     auc = float(np.trapezoid(succ, steps) / (steps[-1] - steps[0])) if len(steps) > 1 else (float(succ[0]) if len(
         succ) else None)
     clean = [c for _, c in data["clean"]]
+    clean_le = [c for _, c in data["clean_last_epoch"]]
     return {**run, "final_success": float(succ[-1]) if len(succ) else None, "success_at": at, "auc": auc,
             "clean_ratio": float(np.mean(clean)) if clean else None,
-            "clean_ratio_last": float(clean[-1]) if clean else None}
+            "clean_ratio_last": float(clean[-1]) if clean else None,
+            # the same, counting only each round's last epoch (the selection after its warm-up)
+            "clean_ratio_last_epoch": float(np.mean(clean_le)) if clean_le else None}
 
 
 def main() -> None:
@@ -139,7 +143,10 @@ def main() -> None:
             "success_at_mean": {b: float(np.mean([r["success_at"][b] for r in g if r["success_at"][b] is not None]))
                                 for b in map(str, budgets)},
             "clean_ratio_mean": float(np.mean(cr)) if cr else None,
-            "clean_ratio_last_mean": float(np.mean([r["clean_ratio_last"] for r in g])) if cr else None}
+            "clean_ratio_last_mean": float(np.mean([r["clean_ratio_last"] for r in g])) if cr else None,
+            "clean_ratio_last_epoch_mean": float(np.mean([r["clean_ratio_last_epoch"] for r in g
+                                                          if r["clean_ratio_last_epoch"] is not None]))
+            if any(r["clean_ratio_last_epoch"] is not None for r in g) else None}
     print(f"\n{'task':16s} {'eps':4s} {'method':13s} {'final success':>16s} {'AUC':>6s} {'clean':>6s}")
     for t, per_eps in table.items():
         for e, per_m in per_eps.items():
