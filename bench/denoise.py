@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from trend_core.config import RewardConfig, TeacherConfig  # noqa: E402
 from trend_core.demos import rollout_expert  # noqa: E402
 from trend_core.envs import MetaWorldEnv  # noqa: E402
+from trend_core.queries import SegmentPool  # noqa: E402
 from trend_core.reward import RewardEnsemble, ranking_agreement  # noqa: E402
 from trend_core.reward_training import PreferenceDataset, RewardTrainer  # noqa: E402
 from trend_core.runfolder import RunFolder  # noqa: E402
@@ -149,6 +150,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--checkpoint", help="train on this run checkpoint's labelled pairs instead (see above)")
     p.add_argument("--first", type=int, help="with --checkpoint: only the first N labelled pairs")
     args = p.parse_args(argv)
+    if args.checkpoint and not Path(args.checkpoint).is_file():
+        p.error(f"--checkpoint: no such file: {args.checkpoint}")
+    if args.first is not None and args.first < 1:
+        p.error(f"--first must be at least 1 (got {args.first})")
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.checkpoint:
         return main_checkpoint(args)
     args.epochs = args.epochs or 15
@@ -156,8 +163,6 @@ def main(argv: list[str] | None = None) -> dict:
         args.pairs, args.heldout, args.epochs, args.hidden, args.seeds, args.episodes_per_kind = \
             500, 500, 6, 64, 1, 4
         args.variants = [v for v in args.variants if v in ("none", "tri", "rime", "tri+holdout")]
-    if args.threads:
-        torch.set_num_threads(args.threads)
     t0 = time.time()
     pool = build_pool(args.task, args.episodes_per_kind, 50, seed=123)
     print(f"pool: {len(pool['rew'])} segments of 50 steps from {4 * args.episodes_per_kind} episodes "
@@ -205,8 +210,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 def main_checkpoint(args) -> dict:
     """Every selector on one run's real labels: fresh models, the run's reward settings, the run's pool."""
-    if args.threads:
-        torch.set_num_threads(args.threads)
     ck = RunFolder.load_checkpoint(Path(args.checkpoint))
     learner, run_reward = ck["learner"], dict(ck["config"]["reward"])
     prefs = learner["prefs"]
@@ -218,11 +221,12 @@ def main_checkpoint(args) -> dict:
     if not len(y):
         raise SystemExit(f"{args.checkpoint}: no labelled pairs with a known true preference")
     epochs = 6 if args.quick else (args.epochs or run_reward["epochs"])
-    segs = learner["pool"]["segments"]
-    pick = np.random.default_rng(5).choice(len(segs), min(400, len(segs)), replace=False)
-    pool_obs = np.stack([segs[i].obs[:-1] for i in pick])
-    pool_act = np.stack([segs[i].actions for i in pick])
-    pool_true = np.array([segs[i].rewards.sum() for i in pick])
+    pool = SegmentPool()
+    pool.load_state_dict(learner["pool"])
+    ids = pool.ids()
+    pick = np.random.default_rng(5).choice(ids, min(400, len(ids)), replace=False)
+    pool_obs, pool_act = pool.stack(pick)
+    pool_true = np.array([pool.get(int(i)).true_return for i in pick])
     decided = y_true != 0.5
     noise = float((y[decided] != y_true[decided]).mean())
     print(f"{args.checkpoint}: {len(y)} labelled pairs, label noise {noise:.3f}, pool {len(pick)} segments, "

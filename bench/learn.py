@@ -83,6 +83,12 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
             "wall_s": time.time() - t0}
 
 
+def _mean(values) -> float | None:
+    """Mean over the runs that have the figure (None where none has it)."""
+    xs = [v for v in values if v is not None]
+    return float(np.mean(xs)) if xs else None
+
+
 def summarise(run: dict, budgets: list[int]) -> dict:
     from services.plot import load_run
 
@@ -96,10 +102,9 @@ def summarise(run: dict, budgets: list[int]) -> dict:
     clean = [c for _, c in data["clean"]]
     clean_le = [c for _, c in data["clean_last_epoch"]]
     return {**run, "final_success": float(succ[-1]) if len(succ) else None, "success_at": at, "auc": auc,
-            "clean_ratio": float(np.mean(clean)) if clean else None,
-            "clean_ratio_last": float(clean[-1]) if clean else None,
+            "clean_ratio": _mean(clean), "clean_ratio_last": float(clean[-1]) if clean else None,
             # the same, counting only each round's last epoch (the selection after its warm-up)
-            "clean_ratio_last_epoch": float(np.mean(clean_le)) if clean_le else None}
+            "clean_ratio_last_epoch": _mean(clean_le)}
 
 
 def main() -> None:
@@ -135,18 +140,13 @@ def main() -> None:
                                               key=lambda r: (r["method"], r["task"], r["eps"])):
         g = list(group)
         fs = [r["final_success"] for r in g if r["final_success"] is not None]
-        cr = [r["clean_ratio"] for r in g if r["clean_ratio"] is not None]
         table.setdefault(t, {}).setdefault(f"{e:g}", {})[m] = {
-            "seeds": [r["seed"] for r in g], "final_success": fs, "final_success_mean": float(np.mean(fs)) if fs
-            else None, "final_success_std": float(np.std(fs)) if fs else None,
-            "auc_mean": float(np.mean([r["auc"] for r in g if r["auc"] is not None])),
-            "success_at_mean": {b: float(np.mean([r["success_at"][b] for r in g if r["success_at"][b] is not None]))
-                                for b in map(str, budgets)},
-            "clean_ratio_mean": float(np.mean(cr)) if cr else None,
-            "clean_ratio_last_mean": float(np.mean([r["clean_ratio_last"] for r in g])) if cr else None,
-            "clean_ratio_last_epoch_mean": float(np.mean([r["clean_ratio_last_epoch"] for r in g
-                                                          if r["clean_ratio_last_epoch"] is not None]))
-            if any(r["clean_ratio_last_epoch"] is not None for r in g) else None}
+            "seeds": [r["seed"] for r in g], "final_success": fs, "final_success_mean": _mean(fs),
+            "final_success_std": float(np.std(fs)) if fs else None,
+            "auc_mean": _mean(r["auc"] for r in g),
+            "success_at_mean": {b: _mean(r["success_at"][b] for r in g) for b in map(str, budgets)},
+            **{f"{k}_mean": _mean(r[k] for r in g)
+               for k in ("clean_ratio", "clean_ratio_last", "clean_ratio_last_epoch")}}
     print(f"\n{'task':16s} {'eps':4s} {'method':13s} {'final success':>16s} {'AUC':>6s} {'clean':>6s}")
     for t, per_eps in table.items():
         for e, per_m in per_eps.items():
