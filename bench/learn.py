@@ -162,8 +162,12 @@ def main() -> None:
             dirs = [Path(r["run_dir"]) for r in rows if r["task"] == t and r["eps"] == e]
             if dirs:
                 plot_runs(dirs, out / f"{t}_eps{e:g}.png", group_by="run")
+    # The ratio against the baseline of the same run: TREND's final success over PEBBLE+demo's.
+    ratio = {f"{t}/eps{e}": (m["trend"]["final_success_mean"] / m["pebble"]["final_success_mean"]
+                             if m["pebble"]["final_success_mean"] else None)
+             for t, per_eps in table.items() for e, m in per_eps.items() if "trend" in m and "pebble" in m}
     emit({"bench": "learn", "protocol": "quick" if args.quick else args.protocol, "steps": proto["steps"],
-          "wall_s": time.time() - t0, "failed_runs": len(failed), "table": table})
+          "wall_s": time.time() - t0, "failed_runs": len(failed), "ratio_trend_vs_pebble": ratio, "table": table})
 
 
 if __name__ == "__main__":
