@@ -13,11 +13,17 @@ The baseline is ``none`` (PEBBLE: no selection), trained in the same run.
 and the truth, from a `trend train` / `trend up` checkpoint): each selector trains fresh models on
 exactly those labels with the run's reward settings, and the held-out score becomes how well r_hat
 ranks the run's segment pool by true return. It answers "what would another selector have made of
-the labels this run actually got".
+the labels this run actually got". ``--replay`` re-runs the run's reward rounds instead: round r
+trains (fresh models if the run used them, the run's early stop) on the first r * reward_batch labels
+in the order they arrived, so the clean ratio is counted as the learner counts it online — minutes
+per schedule instead of a whole learning run. Its first model seed is the run's, so with the run's own
+settings it retraces the run's rounds exactly; with other settings, queries do not follow the
+replayed models (they are the run's own), so it estimates that schedule's online figure.
 
     python bench/denoise.py --quick         # < 1 minute
     python bench/denoise.py                 # the full protocol (see README)
     python bench/denoise.py --checkpoint runs/x/checkpoints/ckpt_000015000.pt --variants none tri
+    python bench/denoise.py --checkpoint runs/x/checkpoints/ckpt_000020000.pt --replay --variants tri
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trend_core.config import RewardConfig, TeacherConfig  # noqa: E402
+from trend_core.config import RewardConfig, TeacherConfig, _parse_env_value  # noqa: E402
 from trend_core.demos import rollout_expert  # noqa: E402
 from trend_core.envs import MetaWorldEnv  # noqa: E402
 from trend_core.queries import SegmentPool  # noqa: E402
@@ -149,11 +155,23 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--checkpoint", help="train on this run checkpoint's labelled pairs instead (see above)")
     p.add_argument("--first", type=int, help="with --checkpoint: only the first N labelled pairs")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --checkpoint: a reward setting for every variant, e.g. --set gamma=0.5")
+    p.add_argument("--replay", action="store_true",
+                   help="with --checkpoint: re-run the run's reward rounds on its label stream (see above)")
     args = p.parse_args(argv)
     if args.checkpoint and not Path(args.checkpoint).is_file():
         p.error(f"--checkpoint: no such file: {args.checkpoint}")
     if args.first is not None and args.first < 1:
         p.error(f"--first must be at least 1 (got {args.first})")
+    if (args.replay or args.set) and not args.checkpoint:
+        p.error("--replay and --set need --checkpoint")
+    args.overrides = {}
+    for item in args.set:
+        key, sep, raw = item.partition("=")
+        if not sep or key not in RewardConfig.model_fields:
+            p.error(f"--set expects KEY=VALUE with KEY a [reward] setting, got {item!r}")
+        args.overrides[key] = _parse_env_value(raw)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.checkpoint:
@@ -232,39 +250,72 @@ def main_checkpoint(args) -> dict:
     print(f"{args.checkpoint}: {len(y)} labelled pairs, label noise {noise:.3f}, pool {len(pick)} segments, "
           f"{epochs} epochs", file=sys.stderr)
     summary: dict[str, dict] = {}
+    run_seed = int(ck["config"]["train"]["seed"])
     for v in args.variants:
         runs = []
-        for seed in range(args.seeds):
-            # The run's own reward settings (early stop off so every variant trains as long), then the variant.
-            cfg = RewardConfig(**{**run_reward, "epochs": epochs, "early_stop_acc": 1.0, "bf16": not args.fp32,
-                                  "reinit_each_round": False, **VARIANTS[v]})
+        for i in range(args.seeds):
+            # A replay's first model seed is the run's own: with the run's settings it retraces the
+            # run's rounds exactly (same initialisations, same minibatch orders, same labels).
+            seed = run_seed + i if args.replay else i
+            if args.replay:  # the run's schedule as it ran: its early stop, its re-initialisation
+                cfg = RewardConfig(**{**run_reward, "epochs": epochs, "bf16": run_reward["bf16"] and not args.fp32,
+                                      **VARIANTS[v], **args.overrides})
+            else:  # one round on every label, early stop off so every variant trains as long
+                cfg = RewardConfig(**{**run_reward, "epochs": epochs, "early_stop_acc": 1.0, "bf16": not args.fp32,
+                                      "reinit_each_round": False, **VARIANTS[v], **args.overrides})
             torch.manual_seed(seed)
             ens = RewardEnsemble(obs.shape[-1], act.shape[-1], cfg.ensemble_size, cfg.hidden, cfg.layers, seed)
             trainer = RewardTrainer(ens, cfg, torch.device("cpu"), seed)
             data = PreferenceDataset(obs.shape[-1], act.shape[-1], obs.shape[2], len(y))
-            data.add(obs, act, y, y_true)
             t = time.time()
-            stats = trainer.train_round(data)
+            if args.replay:
+                rounds = replay_rounds(trainer, data, obs, act, y, y_true, cfg.reward_batch)
+                stats = rounds[-1]
+            else:
+                data.add(obs, act, y, y_true)
+                stats = trainer.train_round(data)
+                rounds = [stats]
             with torch.no_grad():
                 pred = ens.reward(torch.as_tensor(pool_obs), torch.as_tensor(pool_act)).sum(-1).numpy()
             rank_acc, _ = ranking_agreement(pool_true, pred)
-            runs.append({"clean_ratio": stats.clean_ratio, "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
-                         "pool_rank_acc": rank_acc, "epoch_clean_ratio": stats.epoch_clean_ratio})
-            print(f"seed={seed} {v:16s} clean={stats.clean_ratio:.3f} last-epoch={stats.clean_ratio_last_epoch:.3f} "
-                  f"pool-rank={rank_acc:.3f} ({time.time() - t:.1f}s)", file=sys.stderr)
-        summary[v] = {k: float(np.mean([r[k] for r in runs]))
-                      for k in ("clean_ratio", "clean_ratio_last_epoch", "pool_rank_acc")}
-        summary[v]["epoch_clean_ratio"] = np.mean([r["epoch_clean_ratio"] for r in runs], 0).round(4).tolist()
-    print(f"\n{'variant':16s} {'clean':>6s} {'last epoch':>11s} {'pool rank':>10s}", file=sys.stderr)
+            # Over several rounds "clean" is the learner's online figure: the mean of the rounds' ratios.
+            runs.append({"clean_ratio": float(np.mean([r.clean_ratio for r in rounds])),
+                         "clean_ratio_last_epoch": float(np.mean([r.clean_ratio_last_epoch for r in rounds])),
+                         "clean_ratio_last_round": stats.clean_ratio,
+                         "pool_rank_acc": rank_acc, "epoch_clean_ratio": stats.epoch_clean_ratio,
+                         "round_clean_ratio": [round(r.clean_ratio, 4) for r in rounds]})
+            print(f"seed={seed} {v:16s} clean={runs[-1]['clean_ratio']:.3f} "
+                  f"last-epoch={runs[-1]['clean_ratio_last_epoch']:.3f} pool-rank={rank_acc:.3f} "
+                  f"rounds={runs[-1]['round_clean_ratio']} ({time.time() - t:.1f}s)", file=sys.stderr)
+        keys = ("clean_ratio", "clean_ratio_last_epoch", "clean_ratio_last_round", "pool_rank_acc")
+        summary[v] = {k: float(np.mean([r[k] for r in runs])) for k in keys}
+        if not args.replay:  # one round: every epoch's ratio (a replay's rounds stop at different epochs)
+            summary[v]["epoch_clean_ratio"] = np.mean([r["epoch_clean_ratio"] for r in runs], 0).round(4).tolist()
+        summary[v]["round_clean_ratio"] = np.mean([r["round_clean_ratio"] for r in runs], 0).round(4).tolist()
+    print(f"\n{'variant':16s} {'clean':>6s} {'last epoch':>11s} {'last round':>11s} {'pool rank':>10s}"
+          f"{'  (means over rounds)' if args.replay else ''}", file=sys.stderr)
     for v, r in summary.items():
-        print(f"{v:16s} {r['clean_ratio']:6.3f} {r['clean_ratio_last_epoch']:11.3f} {r['pool_rank_acc']:10.3f}",
-              file=sys.stderr)
+        print(f"{v:16s} {r['clean_ratio']:6.3f} {r['clean_ratio_last_epoch']:11.3f} "
+              f"{r['clean_ratio_last_round']:11.3f} {r['pool_rank_acc']:10.3f}", file=sys.stderr)
     out = {"bench": "denoise", "checkpoint": str(args.checkpoint), "pairs": int(len(y)), "label_noise": noise,
-           "epochs": epochs, "seeds": args.seeds, "variants": summary}
+           "epochs": epochs, "seeds": args.seeds, "replay": args.replay, "set": args.overrides,
+           "variants": summary}
     if "tri" in summary and "none" in summary:
         out["ratio"] = summary["tri"]["clean_ratio"] / summary["none"]["clean_ratio"]
     print(json.dumps(out))
     return out
+
+
+def replay_rounds(trainer: RewardTrainer, data: PreferenceDataset, obs: np.ndarray, act: np.ndarray,
+                  y: np.ndarray, y_true: np.ndarray, batch: int) -> list:
+    """The learner's reward rounds on a recorded label stream: after each ``batch`` labels, one round
+    on everything so far (the trainer re-initialises or carries its models as its config says)."""
+    rounds = []
+    for start in range(0, len(y), batch):
+        sl = slice(start, start + batch)
+        data.add(obs[sl], act[sl], y[sl], y_true[sl])
+        rounds.append(trainer.train_round(data))
+    return rounds
 
 
 def print_table(summary: dict, args) -> None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import subprocess
 import sys
 import time
@@ -49,7 +50,7 @@ PROTOCOLS = {
     # (20 epochs with a 5-epoch warm-up trains on cleaner labels but did worse on success here: README.)
     # Batch 256 with bf16 autocast; two runs at a time, one torch thread each.
     "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2],
-            "methods": ["trend", "pebble", "bc"], "steps": 20_000, "parallel": 2,
+            "methods": ["trend", "pebble", "bc"], "steps": 20_000, "parallel": 2, "final_episodes": 100,
             "set": ["train.torch_threads=1", "train.eval_every=2500", "sac.seed_steps=5000",
                     "reward.num_interact=2500", "reward.reward_batch=200", "reward.max_feedback=1200",
                     "sac.init_temperature=0.01", "reward.reinit_each_round=true", "reward.warmup_epochs=10"]},
@@ -57,9 +58,9 @@ PROTOCOLS = {
     # 100 queries every 5k steps; all three tasks and noise levels, five seeds.
     "gpu": {"config": "configs/button-press.toml", "tasks": ["button-press-v3", "drawer-open-v3", "hammer-v3"],
             "eps": [0.2, 0.3, 0.4], "seeds": [0, 1, 2, 3, 4], "methods": list(METHODS), "steps": 1_000_000,
-            "parallel": 4, "set": ["train.device=cuda"]},
+            "parallel": 4, "final_episodes": 100, "set": ["train.device=cuda"]},
     "quick": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0],
-              "methods": ["trend", "pebble", "bc"], "steps": 1000, "parallel": 2,
+              "methods": ["trend", "pebble", "bc"], "steps": 1000, "parallel": 2, "final_episodes": 3,
               "set": ["train.torch_threads=1", "env.episode_length=250", "train.eval_every=500",
                       "train.eval_episodes=2", "sac.seed_steps=250", "reward.num_interact=250",
                       "reward.reward_batch=20",
@@ -68,7 +69,7 @@ PROTOCOLS = {
 
 
 def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: int, steps: int,
-            extra: list[str]) -> dict:
+            extra: list[str], final_episodes: int = 0) -> dict:
     run_dir = out / f"{method}_{task}_eps{eps:g}_s{seed}"
     sets = [f"run={method}", f"env.task={task}", f"teacher.eps={eps}", f"train.seed={seed}", *extra,
             *METHODS[method]]
@@ -79,8 +80,23 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
     t0 = time.time()
     with open(out / f"{run_dir.name}.log", "wb") as log:
         rc = subprocess.run(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode
+    reeval = final_reeval(run_dir, final_episodes) if rc == 0 and final_episodes else None
     return {"method": method, "task": task, "eps": eps, "seed": seed, "run_dir": str(run_dir), "rc": rc,
-            "wall_s": time.time() - t0}
+            "wall_s": time.time() - t0, "final_reeval": reeval}
+
+
+def final_reeval(run_dir: Path, episodes: int) -> float | None:
+    """The final policy's success on ``episodes`` fresh episodes (`trend eval`): the run's own last
+    evaluation has only ``train.eval_episodes`` (10 on the CPU protocol, a standard error of ~15 points)."""
+    ckpts = sorted((run_dir / "checkpoints").glob("ckpt_*.pt"))
+    if not ckpts:
+        return None
+    res = subprocess.run([sys.executable, "-m", "services.cli", "eval", str(ckpts[-1]), "--episodes", str(episodes),
+                          "--threads", "1"], cwd=ROOT, capture_output=True, text=True)
+    if res.returncode != 0:
+        print(f"trend eval failed on {ckpts[-1]}: {res.stderr.strip()[-500:]}", file=sys.stderr)
+        return None
+    return float(json.loads(res.stdout.strip().splitlines()[-1])["success_rate"])
 
 
 def _mean(values) -> float | None:
@@ -116,20 +132,25 @@ def main() -> None:
     p.add_argument("--steps", type=int)
     p.add_argument("--parallel", type=int)
     p.add_argument("--out", default=None)
+    p.add_argument("--final-episodes", type=int,
+                   help="re-evaluate each run's final policy on this many fresh episodes (0: off)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="extra config override for every run (after the protocol's own)")
     args = p.parse_args()
     proto = dict(PROTOCOLS["quick" if args.quick else args.protocol])
-    for k in ("methods", "seeds", "steps", "parallel"):
-        if getattr(args, k):
+    for k in ("methods", "seeds", "steps", "parallel", "final_episodes"):
+        if getattr(args, k) is not None:
             proto[k] = getattr(args, k)
+    if proto["final_episodes"] < 0:
+        p.error(f"--final-episodes must be 0 or more (got {proto['final_episodes']})")
     proto["set"] = [*proto["set"], *args.set]
     out = Path(args.out or ROOT / "runs" / f"learn_{'quick' if args.quick else args.protocol}")
     out.mkdir(parents=True, exist_ok=True)
     grid = list(itertools.product(proto["methods"], proto["tasks"], proto["eps"], proto["seeds"]))
     t0 = time.time()
     with ThreadPoolExecutor(proto["parallel"]) as pool:
-        runs = list(pool.map(lambda g: run_one(out, proto["config"], *g, proto["steps"], proto["set"]), grid))
+        runs = list(pool.map(lambda g: run_one(out, proto["config"], *g, proto["steps"], proto["set"],
+                                               proto["final_episodes"]), grid))
     failed = [r for r in runs if r["rc"] != 0]
     if failed:
         print(f"{len(failed)} runs failed: see {out}/*.log", file=sys.stderr)
@@ -140,21 +161,27 @@ def main() -> None:
                                               key=lambda r: (r["method"], r["task"], r["eps"])):
         g = list(group)
         fs = [r["final_success"] for r in g if r["final_success"] is not None]
+        fr = [r["final_reeval"] for r in g if r["final_reeval"] is not None]
         table.setdefault(t, {}).setdefault(f"{e:g}", {})[m] = {
             "seeds": [r["seed"] for r in g], "final_success": fs, "final_success_mean": _mean(fs),
             "final_success_std": float(np.std(fs)) if fs else None,
+            # the final policy on final_episodes fresh episodes (None where off)
+            "final_reeval": fr, "final_reeval_mean": _mean(fr), "final_reeval_std": float(np.std(fr)) if fr else None,
             "auc_mean": _mean(r["auc"] for r in g),
             "success_at_mean": {b: _mean(r["success_at"][b] for r in g) for b in map(str, budgets)},
             **{f"{k}_mean": _mean(r[k] for r in g)
                for k in ("clean_ratio", "clean_ratio_last", "clean_ratio_last_epoch")}}
-    print(f"\n{'task':16s} {'eps':4s} {'method':13s} {'final success':>16s} {'AUC':>6s} {'clean':>6s}")
+    print(f"\n{'task':16s} {'eps':4s} {'method':13s} {'final success':>16s} {'re-evaluated':>14s} {'AUC':>6s} "
+          f"{'clean':>6s}")
     for t, per_eps in table.items():
         for e, per_m in per_eps.items():
             for m, v in per_m.items():
                 fs = f"{100 * v['final_success_mean']:.0f}% ± {100 * v['final_success_std']:.0f}" \
                     if v["final_success_mean"] is not None else "-"
                 cr = f"{100 * v['clean_ratio_mean']:.0f}%" if v["clean_ratio_mean"] is not None else "-"
-                print(f"{t:16s} {e:4s} {m:13s} {fs:>16s} {100 * v['auc_mean']:5.0f}% {cr:>6s}")
+                rv = f"{100 * v['final_reeval_mean']:.0f}% ± {100 * v['final_reeval_std']:.0f}" \
+                    if v["final_reeval_mean"] is not None else "-"
+                print(f"{t:16s} {e:4s} {m:13s} {fs:>16s} {rv:>14s} {100 * v['auc_mean']:5.0f}% {cr:>6s}")
     from services.plot import plot_runs
 
     for t in proto["tasks"]:
@@ -166,8 +193,13 @@ def main() -> None:
     ratio = {f"{t}/eps{e}": (m["trend"]["final_success_mean"] / m["pebble"]["final_success_mean"]
                              if m["pebble"]["final_success_mean"] else None)
              for t, per_eps in table.items() for e, m in per_eps.items() if "trend" in m and "pebble" in m}
+    ratio_reeval = {f"{t}/eps{e}": (m["trend"]["final_reeval_mean"] / m["pebble"]["final_reeval_mean"]
+                                    if m["pebble"]["final_reeval_mean"] and m["trend"]["final_reeval_mean"] is not None
+                                    else None)
+                    for t, per_eps in table.items() for e, m in per_eps.items() if "trend" in m and "pebble" in m}
     emit({"bench": "learn", "protocol": "quick" if args.quick else args.protocol, "steps": proto["steps"],
-          "wall_s": time.time() - t0, "failed_runs": len(failed), "ratio_trend_vs_pebble": ratio, "table": table})
+          "wall_s": time.time() - t0, "failed_runs": len(failed), "ratio_trend_vs_pebble": ratio,
+          "ratio_trend_vs_pebble_reeval": ratio_reeval, "final_episodes": proto["final_episodes"], "table": table})
 
 
 if __name__ == "__main__":

@@ -117,6 +117,25 @@ def cmd_up(args: argparse.Namespace) -> int:
     return Launcher(args.config, run_dir, args.actors, args.steps).run(display=not args.no_progress)
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from trend_core.driver import evaluate_checkpoint
+
+    if args.episodes < 1:
+        print(f"trend eval: --episodes must be at least 1 (got {args.episodes})", file=sys.stderr)
+        return 2
+    for ck in args.checkpoints:
+        if not Path(ck).is_file():
+            print(f"trend eval: no such checkpoint: {ck}", file=sys.stderr)
+            return 2
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    for ck in args.checkpoints:
+        print(json.dumps(evaluate_checkpoint(ck, args.episodes, args.seed)), flush=True)
+    return 0
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from services.plot import plot_runs
 
@@ -173,6 +192,13 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--role", choices=["learner", "labeller", "explore", "eval"], help="default: $TREND_ROLE")
     h.add_argument("--timeout", type=float, default=5.0)
     h.set_defaults(func=cmd_health)
+
+    ev = sub.add_parser("eval", help="re-evaluate checkpoints' policies on fresh episodes (one JSON line each)")
+    ev.add_argument("checkpoints", nargs="+", help="checkpoint files (runs/<run>/checkpoints/ckpt_*.pt)")
+    ev.add_argument("--episodes", type=int, default=50)
+    ev.add_argument("--seed", type=int, help="eval env seed (default: run seed + 2,000,003, unused by the run)")
+    ev.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ev.set_defaults(func=cmd_eval)
 
     pl = sub.add_parser("plot", help="learning curves and clean-label ratio of one or more runs")
     pl.add_argument("runs", nargs="+", help="run folders")

@@ -48,6 +48,25 @@ def evaluate(learner: TrendLearner, env: MetaWorldEnv, episodes: int) -> dict[st
     return {"success_rate": float(np.mean(succ)), "mean_return": float(np.mean(rets))}
 
 
+def evaluate_checkpoint(path: str | Path, episodes: int, seed: int | None = None) -> dict[str, float]:
+    """Re-evaluate a checkpoint's policy (from `trend train` or the learner service) on ``episodes``
+    fresh episodes. The default env seed (run seed + 2,000,003) is one neither training nor the run's
+    scheduled evaluations used, so the figure is an independent estimate of the final success."""
+    ck = RunFolder.load_checkpoint(Path(path))
+    # Service checkpoints carry their own sections (bus, http, ...); the policy needs only the core's.
+    cfg = TrendConfig.model_validate({k: v for k, v in ck["config"].items() if k in TrendConfig.model_fields})
+    env_seed = cfg.train.seed + 2_000_003 if seed is None else seed
+    env = MetaWorldEnv(cfg.env.task, env_seed, cfg.env.episode_length)
+    try:
+        learner = TrendLearner(cfg, env.obs_dim, env.act_dim, None, torch.device("cpu"))
+        learner.sac.load_state_dict(ck["learner"]["sac"])
+        res = evaluate(learner, env, episodes)
+    finally:
+        env.close()
+    return {"checkpoint": str(path), "env_steps": int(ck["learner"]["counters"]["env_steps"]),
+            "episodes": episodes, "env_seed": env_seed, **res}
+
+
 def reward_round(learner: TrendLearner, teacher: ScriptedTeacher) -> dict[str, float]:
     """Ask the scripted teacher about this round's queries, then train the reward ensemble."""
     queries = learner.make_queries()
