@@ -52,18 +52,23 @@ def plot_runs(runs: list[Path], out: Path, group_by: str = "run") -> dict:
         groups.setdefault(str(_config_value(data["config"], group_by)), []).append(data)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     summary = {}
-    for name, items in groups.items():
+    for i, (name, items) in enumerate(groups.items()):
+        color = f"C{i % 10}"  # one colour per group in both panels
         steps, m, s = _mean_std([d["eval"] for d in items if d["eval"]])
-        if len(steps):
-            ax1.plot(steps, 100 * m, label=f"{name} (n={len(items)})")
-            ax1.fill_between(steps, 100 * (m - s), 100 * (m + s), alpha=0.2)
+        if len(steps) == 1:  # one evaluation: a fixed policy (BC only), drawn as a level across the plot
+            ax1.axhline(100 * m[0], ls="--", color=color, label=f"{name} (n={len(items)}, fixed policy)")
+            ax1.axhspan(100 * (m[0] - s[0]), 100 * (m[0] + s[0]), color=color, alpha=0.1)
+        elif len(steps):
+            ax1.plot(steps, 100 * m, color=color, label=f"{name} (n={len(items)})")
+            ax1.fill_between(steps, 100 * (m - s), 100 * (m + s), color=color, alpha=0.2)
         cs, cm, cstd = _mean_std([d["clean"] for d in items if d["clean"]])
         if len(cs):
-            ax2.plot(cs, 100 * cm, label=name)
-            ax2.fill_between(cs, 100 * (cm - cstd), 100 * (cm + cstd), alpha=0.2)
+            ax2.plot(cs, 100 * cm, color=color, label=name)
+            ax2.fill_between(cs, 100 * (cm - cstd), 100 * (cm + cstd), color=color, alpha=0.2)
         summary[name] = {"seeds": len(items),
                          "final_success": float(m[-1]) if len(steps) else None,
                          "final_success_std": float(s[-1]) if len(steps) else None,
+                         "fixed_policy": len(steps) == 1,
                          "mean_clean_ratio": float(np.mean(cm)) if len(cs) else None}
     ax1.set(xlabel="env steps", ylabel="success rate (%)", title="Success (mean ± std over seeds)")
     ax2.set(xlabel="env steps", ylabel="clean labels trained on (%)", title="Clean-label ratio")
