@@ -309,7 +309,9 @@ def main_checkpoint(args) -> dict:
 def replay_rounds(trainer: RewardTrainer, data: PreferenceDataset, obs: np.ndarray, act: np.ndarray,
                   y: np.ndarray, y_true: np.ndarray, batch: int) -> list:
     """The learner's reward rounds on a recorded label stream: after each ``batch`` labels, one round
-    on everything so far (the trainer re-initialises or carries its models as its config says)."""
+    on everything so far (the trainer re-initialises or carries its models as its config says).
+    The checkpoint does not record round boundaries, so a run whose rounds lost queries (timeouts,
+    skipped pairs) is cut every ``batch`` answered labels: close to its rounds, not exactly them."""
     rounds = []
     for start in range(0, len(y), batch):
         sl = slice(start, start + batch)
