@@ -39,7 +39,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trend_core.config import RewardConfig, TeacherConfig, _parse_env_value  # noqa: E402
+from trend_core.config import ConfigError, RewardConfig, TeacherConfig, parse_overrides  # noqa: E402
 from trend_core.demos import rollout_expert  # noqa: E402
 from trend_core.envs import MetaWorldEnv  # noqa: E402
 from trend_core.queries import SegmentPool  # noqa: E402
@@ -166,12 +166,13 @@ def main(argv: list[str] | None = None) -> dict:
         p.error(f"--first must be at least 1 (got {args.first})")
     if (args.replay or args.set) and not args.checkpoint:
         p.error("--replay and --set need --checkpoint")
-    args.overrides = {}
-    for item in args.set:
-        key, sep, raw = item.partition("=")
-        if not sep or key not in RewardConfig.model_fields:
-            p.error(f"--set expects KEY=VALUE with KEY a [reward] setting, got {item!r}")
-        args.overrides[key] = _parse_env_value(raw)
+    try:
+        args.overrides = parse_overrides(args.set)
+    except ConfigError as e:
+        p.error(str(e))
+    for key in args.overrides:
+        if key not in RewardConfig.model_fields:
+            p.error(f"--set: {key!r} is not a [reward] setting (e.g. --set gamma=0.5)")
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.checkpoint:

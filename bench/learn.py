@@ -88,13 +88,15 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
 def final_reeval(run_dir: Path, episodes: int) -> float | None:
     """The final policy's success on ``episodes`` fresh episodes (`trend eval`): the run's own last
     evaluation has only ``train.eval_episodes`` (10 on the CPU protocol, a standard error of ~15 points)."""
-    ckpts = sorted((run_dir / "checkpoints").glob("ckpt_*.pt"))
-    if not ckpts:
+    from trend_core.runfolder import RunFolder
+
+    ckpt = RunFolder(run_dir).latest_checkpoint()
+    if ckpt is None:
         return None
-    res = subprocess.run([sys.executable, "-m", "services.cli", "eval", str(ckpts[-1]), "--episodes", str(episodes),
+    res = subprocess.run([sys.executable, "-m", "services.cli", "eval", str(ckpt), "--episodes", str(episodes),
                           "--threads", "1"], cwd=ROOT, capture_output=True, text=True)
     if res.returncode != 0:
-        print(f"trend eval failed on {ckpts[-1]}: {res.stderr.strip()[-500:]}", file=sys.stderr)
+        print(f"trend eval failed on {ckpt}: {res.stderr.strip()[-500:]}", file=sys.stderr)
         return None
     return float(json.loads(res.stdout.strip().splitlines()[-1])["success_rate"])
 
@@ -189,17 +191,22 @@ def main() -> None:
             dirs = [Path(r["run_dir"]) for r in rows if r["task"] == t and r["eps"] == e]
             if dirs:
                 plot_runs(dirs, out / f"{t}_eps{e:g}.png", group_by="run")
-    # The ratio against the baseline of the same run: TREND's final success over PEBBLE+demo's.
-    ratio = {f"{t}/eps{e}": (m["trend"]["final_success_mean"] / m["pebble"]["final_success_mean"]
-                             if m["pebble"]["final_success_mean"] else None)
-             for t, per_eps in table.items() for e, m in per_eps.items() if "trend" in m and "pebble" in m}
-    ratio_reeval = {f"{t}/eps{e}": (m["trend"]["final_reeval_mean"] / m["pebble"]["final_reeval_mean"]
-                                    if m["pebble"]["final_reeval_mean"] and m["trend"]["final_reeval_mean"] is not None
-                                    else None)
-                    for t, per_eps in table.items() for e, m in per_eps.items() if "trend" in m and "pebble" in m}
     emit({"bench": "learn", "protocol": "quick" if args.quick else args.protocol, "steps": proto["steps"],
-          "wall_s": time.time() - t0, "failed_runs": len(failed), "ratio_trend_vs_pebble": ratio,
-          "ratio_trend_vs_pebble_reeval": ratio_reeval, "final_episodes": proto["final_episodes"], "table": table})
+          "wall_s": time.time() - t0, "failed_runs": len(failed),
+          "ratio_trend_vs_pebble": trend_vs_pebble(table, "final_success_mean"),
+          "ratio_trend_vs_pebble_reeval": trend_vs_pebble(table, "final_reeval_mean"),
+          "final_episodes": proto["final_episodes"], "table": table})
+
+
+def trend_vs_pebble(table: dict, key: str) -> dict[str, float | None]:
+    """The ratio against the baseline of the same run: TREND's figure over PEBBLE+demo's, per task and eps."""
+    out = {}
+    for t, per_eps in table.items():
+        for e, m in per_eps.items():
+            if "trend" in m and "pebble" in m:
+                num, den = m["trend"][key], m["pebble"][key]
+                out[f"{t}/eps{e}"] = num / den if num is not None and den else None
+    return out
 
 
 if __name__ == "__main__":

@@ -11,20 +11,9 @@ from pathlib import Path
 
 def _config(args: argparse.Namespace):
     from services.config import load_service_config
-    from trend_core.config import ConfigError
+    from trend_core.config import parse_overrides
 
-    overrides: dict = {}
-    for item in args.set or []:
-        key, sep, raw = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-        from trend_core.config import _parse_env_value
-
-        node = overrides
-        parts = key.split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = _parse_env_value(raw)
+    overrides = parse_overrides(args.set or [])
     return load_service_config(args.config or os.environ.get("TREND_CONFIG") or None, overrides=overrides)
 
 

@@ -191,6 +191,21 @@ def _parse_env_value(raw: str) -> Any:
         return raw
 
 
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``--set`` items ("section.key=VALUE", VALUE read as TOML, else a string) as a nested dict."""
+    tree: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
+        node = tree
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = _parse_env_value(raw)
+    return tree
+
+
 def _env_overrides(environ: dict[str, str]) -> dict[str, Any]:
     tree: dict[str, Any] = {}
     for name, raw in environ.items():
