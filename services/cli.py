@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pickle
 import sys
 from pathlib import Path
 
@@ -121,7 +122,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     for ck in args.checkpoints:
-        print(json.dumps(evaluate_checkpoint(ck, args.episodes, args.seed)), flush=True)
+        try:
+            res = evaluate_checkpoint(ck, args.episodes, args.seed)
+        except (KeyError, TypeError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
+            print(f"trend eval: {ck} is not a TREND checkpoint ({type(e).__name__}: {e})", file=sys.stderr)
+            return 2
+        print(json.dumps(res), flush=True)
     return 0
 
 

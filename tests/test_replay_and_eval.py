@@ -74,6 +74,11 @@ def test_eval_cli_prints_one_json_line_per_checkpoint_and_rejects_bad_input(fini
     assert main(["eval", str(tmp_path / "missing.pt")]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
     assert main(["eval", str(ckpt), "--episodes", "0"]) == 2
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    capsys.readouterr()
+    assert main(["eval", str(junk)]) == 2
+    assert "is not a TREND checkpoint" in capsys.readouterr().err
 
 
 def _denoise(*args: str) -> subprocess.CompletedProcess:
