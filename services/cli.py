@@ -54,10 +54,18 @@ def _run_dir(args: argparse.Namespace, cfg) -> Path:
     return Path(args.run_dir or f"runs/{cfg.run}")
 
 
+def _record_effective(cfg, run_dir: Path, name: str) -> None:
+    """Each process writes the config it actually runs with to <run>/config/<name>.json."""
+    from trend_core.config import write_resolved_config
+
+    write_resolved_config(cfg, run_dir / "config" / f"{name}.json")
+
+
 def cmd_learner(args: argparse.Namespace) -> int:
     from services.learner.service import LearnerService
 
     cfg = _config(args)
+    _record_effective(cfg, _run_dir(args, cfg), "learner")
     status = LearnerService(cfg, _run_dir(args, cfg), total_steps=args.steps).serve()
     print(json.dumps({k: status.get(k) for k in ("env_steps", "updates", "labels", "done", "checkpoint")}))
     return 0
@@ -65,8 +73,10 @@ def cmd_learner(args: argparse.Namespace) -> int:
 
 def cmd_actor(args: argparse.Namespace) -> int:
     from services.actor.service import ActorService
+    from services.config import resolve_actor_id
 
     cfg = _config(args)
+    _record_effective(cfg, _run_dir(args, cfg), resolve_actor_id(cfg.actor.id))
     ActorService(cfg).serve(max_episodes=args.episodes)
     return 0
 
@@ -75,6 +85,7 @@ def cmd_labeller(args: argparse.Namespace) -> int:
     from services.labeller.service import LabellerService
 
     cfg = _config(args)
+    _record_effective(cfg, _run_dir(args, cfg), "labeller")
     LabellerService(cfg, _run_dir(args, cfg)).serve()
     return 0
 
@@ -104,7 +115,10 @@ def cmd_up(args: argparse.Namespace) -> int:
         import shutil
 
         shutil.rmtree(run_dir)
-    return Launcher(args.config, run_dir, args.actors, args.steps).run(display=not args.no_progress)
+    # The launcher resolves file + environment + --set once and every child loads that result.
+    launcher = Launcher(args.config or os.environ.get("TREND_CONFIG") or None, run_dir, args.actors, args.steps,
+                        overrides=args.set or [])
+    return launcher.run(display=not args.no_progress)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:

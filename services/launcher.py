@@ -1,9 +1,16 @@
 """``trend up``: every service as a local OS process on loopback (the embedded default).
 
 The learner listens on a free loopback port in Zenoh peer mode; labeller and actors connect to
-it (and find each other through Zenoh's gossip). No router, no Docker. Children run in their own
-process groups: Ctrl-C here stops them in order (actors, then labeller, learner last so its final
-checkpoint holds everything), and nothing is left behind.
+it (and find each other through Zenoh's gossip). No router, no Docker.
+
+The launcher resolves the config once (file, then ``TREND_*`` environment, then ``--set``) and
+writes it to ``<run>/config.resolved.json``; every child loads that file, with the user's
+``TREND_*`` variables taken out of its environment (already applied, and re-applying them would
+undo a ``--set`` of the same key) and only its own launch settings (endpoints, actor id and role)
+passed as ``--set``.
+
+Children run in their own process groups: Ctrl-C here stops them in order (actors, then labeller,
+learner last so its final checkpoint holds everything), and nothing is left behind.
 """
 
 from __future__ import annotations
@@ -17,6 +24,9 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from services.config import load_service_config
+from trend_core.config import is_override_var, parse_overrides, write_resolved_config
 
 
 def _die_with_parent() -> None:
@@ -42,32 +52,46 @@ class Child:
     log: Path
 
 
+RESOLVED_CONFIG = "config.resolved.json"
+
+
+def _is_config_var(name: str) -> bool:
+    """Config overrides (already in the resolved file) and the config file's own variable."""
+    return is_override_var(name) or name == "TREND_CONFIG"
+
+
 class Launcher:
     def __init__(self, config: str | None, run_dir: Path, actors: int, steps: int | None, port: int | None = None,
-                 extra_env: dict[str, str] | None = None, python: str = sys.executable):
-        self.config, self.run_dir, self.n_actors, self.steps = config, Path(run_dir), actors, steps
+                 extra_env: dict[str, str] | None = None, python: str = sys.executable,
+                 overrides: list[str] | None = None):
+        """``extra_env`` is the environment on top of this process's (TREND_* keys are config
+        overrides like any other); ``overrides`` are ``--set`` items. A bad value raises
+        ConfigError here, before any process starts."""
+        self.run_dir, self.n_actors, self.steps = Path(run_dir), actors, steps
         self.port = port or free_port()
         self.extra_env = extra_env or {}
         self.python = python
         self.children: list[Child] = []
+        environ = {**os.environ, **self.extra_env}
+        self.cfg = load_service_config(config, environ=environ, overrides=parse_overrides(overrides or []))
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        self.config = str(write_resolved_config(self.cfg, self.run_dir / RESOLVED_CONFIG))
 
     @property
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
 
-    def _base_args(self, command: str) -> list[str]:
-        args = [self.python, "-m", "services.cli", command, "--run-dir", str(self.run_dir)]
-        if self.config:
-            args += ["--config", self.config]
+    def _base_args(self, command: str, **launch: object) -> list[str]:
+        """The child's command line: the resolved config, then its launch settings as --set."""
+        args = [self.python, "-m", "services.cli", command, "--run-dir", str(self.run_dir), "--config", self.config]
+        for key, value in launch.items():
+            args += ["--set", f"{key.replace('__', '.')}={json.dumps(value)}"]
         return args
 
-    def _env(self, **over: str) -> dict[str, str]:
-        env = dict(os.environ)
-        env.update(self.extra_env)
+    def _env(self) -> dict[str, str]:
+        env = {k: v for k, v in {**os.environ, **self.extra_env}.items() if not _is_config_var(k)}
         env.setdefault("MUJOCO_GL", "egl")
         env["PYTHONUNBUFFERED"] = "1"
-        env.update(over)
         return env
 
     def spawn(self, name: str, args: list[str], env: dict[str, str]) -> Child:
@@ -80,20 +104,19 @@ class Launcher:
         return child
 
     def start_learner(self) -> Child:
-        args = self._base_args("learner")
+        args = self._base_args("learner", bus__listen=[self.endpoint])
         if self.steps is not None:
             args += ["--steps", str(self.steps)]
-        return self.spawn("learner", args, self._env(TREND_BUS__LISTEN=json.dumps([self.endpoint])))
+        return self.spawn("learner", args, self._env())
 
     def start_labeller(self) -> Child:
-        return self.spawn("labeller", self._base_args("labeller"),
-                          self._env(TREND_BUS__CONNECT=json.dumps([self.endpoint])))
+        return self.spawn("labeller", self._base_args("labeller", bus__connect=[self.endpoint]), self._env())
 
     def start_actor(self, i: int, role: str = "explore") -> Child:
         ident = f"actor-{i}" if role == "explore" else "eval-0"
-        env = self._env(TREND_BUS__CONNECT=json.dumps([self.endpoint]), TREND_ACTOR__ID=ident,
-                        TREND_ACTOR__ROLE=role, TREND_ACTOR__SEED_OFFSET=str(i + 1))
-        return self.spawn(ident, self._base_args("actor"), env)
+        args = self._base_args("actor", bus__connect=[self.endpoint], actor__id=ident, actor__role=role,
+                               actor__seed_offset=i + 1)
+        return self.spawn(ident, args, self._env())
 
     def start_all(self) -> None:
         self.start_learner()

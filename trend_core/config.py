@@ -7,6 +7,7 @@ A bad value raises :class:`ConfigError` naming the dotted key, before anything s
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any, Literal
@@ -206,12 +207,18 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
     return tree
 
 
+def is_override_var(name: str) -> bool:
+    """An environment variable that overrides a config key (``TREND_SECTION__KEY``, ``TREND_RUN``)."""
+    key = name[len(ENV_PREFIX):] if name.startswith(ENV_PREFIX) else ""
+    return "__" in key or key == "RUN"
+
+
 def _env_overrides(environ: dict[str, str]) -> dict[str, Any]:
     tree: dict[str, Any] = {}
     for name, raw in environ.items():
-        key = name[len(ENV_PREFIX):] if name.startswith(ENV_PREFIX) else ""
-        if "__" not in key and key != "RUN":
+        if not is_override_var(name):
             continue
+        key = name[len(ENV_PREFIX):]
         path = [p.lower() for p in key.split("__")]
         node = tree
         for part in path[:-1]:
@@ -245,18 +252,22 @@ def load_config(
 ) -> TrendConfig:
     """Load TOML at ``path`` (optional), apply env overrides and explicit ``overrides``.
 
-    ``model`` lets the services validate their own sections (a subclass of TrendConfig) from the
-    same file."""
+    A ``.json`` path is a resolved config written by :func:`write_resolved_config` (what `trend up`
+    hands its children). ``model`` lets the services validate their own sections (a subclass of
+    TrendConfig) from the same file."""
     data: dict[str, Any] = {}
     source = "defaults"
     if path is not None:
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text())
+            text = p.read_text()
+            data = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
         except FileNotFoundError:
             raise ConfigError(f"config file not found: {p}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"config file {p} is not valid TOML: {e}") from None
+        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+            raise ConfigError(f"config file {p} is not valid {p.suffix[1:].upper() or 'TOML'}: {e}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {p} must hold a table of sections")
         source = str(p)
     env = _env_overrides(dict(os.environ if environ is None else environ))
     if env:
@@ -268,3 +279,15 @@ def load_config(
         return model.model_validate(data)
     except ValidationError as e:
         raise ConfigError(format_validation_error(e, source)) from None
+
+
+def write_resolved_config(cfg: TrendConfig, path: str | Path) -> Path:
+    """Write a fully resolved config (file + environment + ``--set`` applied) as JSON that
+    :func:`load_config` reads back to an equal config: what every child of `trend up` loads, and
+    each process's record of the settings it actually ran with."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
+    os.replace(tmp, p)  # a child starting now never reads half a file
+    return p
