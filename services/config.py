@@ -94,7 +94,8 @@ class HumanConfig(_Section):
     port: int = Field(8080, ge=0, le=65535)
     tokens: dict[str, str] = Field(default_factory=dict)  # annotator name -> bearer token
     tokens_file: str | None = None  # lines "name:token" (e.g. a Docker secret); merged with tokens
-    lease_s: float = Field(300.0, gt=0)  # how long an annotator holds a query
+    lease_s: float = Field(300.0, gt=0)  # how long an annotator holds a query (the page renews it while open)
+    shuffle_seed: int | None = None  # left/right shuffle; None: OS entropy (tests fix it to repeat presentations)
     overlap: float = Field(0.0, ge=0, le=1)  # share of queries offered to a second annotator (agreement)
     clip_fps: int = Field(20, ge=1, le=60)
     clip_size: int = Field(256, ge=64, le=1024)

@@ -50,7 +50,8 @@ def segments(n: int, h: int = 20, seed: int = 0):
 
 
 class HumanLabeller:
-    def __init__(self, run_dir: Path, overlap: float = 0.0, lease_s: float = 300):
+    # Shuffle seed 3: the first leases are shown swapped, then not (random.Random(3)), so both are exercised.
+    def __init__(self, run_dir: Path, overlap: float = 0.0, lease_s: float = 300, shuffle_seed: int = 3):
         self.run_dir = run_dir
         self.port, self.bus_port = free_port(), free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.bus_port}"
@@ -59,7 +60,8 @@ class HumanLabeller:
                         TREND_LABELLER__HUMAN__TOKENS=json.dumps(TOKENS).replace(":", "=").replace('"alice"', "alice")
                         .replace('"bob"', "bob"),
                         TREND_LABELLER__HUMAN__OVERLAP=str(overlap), TREND_LABELLER__HUMAN__LEASE_S=str(lease_s),
-                        TREND_LABELLER__HUMAN__CLIP_SIZE="128", TREND_BUS__LISTEN=json.dumps([self.endpoint]))
+                        TREND_LABELLER__HUMAN__CLIP_SIZE="128", TREND_LABELLER__HUMAN__SHUFFLE_SEED=str(shuffle_seed),
+                        TREND_BUS__LISTEN=json.dumps([self.endpoint]))
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc = None
 
@@ -97,6 +99,7 @@ class FakeLearner:
         self.keys = Keys("h")
         self.session = open_session(BusConfig(connect=[endpoint]))
         self.labels: dict[int, pb.PreferenceLabel] = {}
+        self.asked: dict[int, pb.PreferenceQuery] = {}
         self.sub = self.session.declare_subscriber(self.keys.label_stream, self._on_label)
 
     def _on_label(self, sample) -> None:
@@ -111,8 +114,34 @@ class FakeLearner:
         q = pb.PreferenceQuery(run="h", id=qid, task="button-press-v3", round=0, created=time.time())
         encode_segment(seg0, "h", "button-press-v3", out=q.seg0)
         encode_segment(seg1, "h", "button-press-v3", out=q.seg1)
+        self.asked[qid] = q
         self.session.put(self.keys.query(qid), q.SerializeToString(), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def close(self) -> None:
         self.sub.undeclare()
         self.session.close()
+
+
+class ReferenceClips:
+    """The test's own rendering of each queried segment (same renderer and encoder settings as the
+    labeller's, in this process), to say byte for byte which segment a served clip shows."""
+
+    def __init__(self, clip_dir: Path, size: int = 128, fps: int = 20):
+        from services.labeller.human import ClipRenderer
+
+        self.renderer = ClipRenderer("button-press-v3", clip_dir, size, fps)
+
+    def which(self, query: pb.PreferenceQuery, clip: bytes) -> int:
+        """0 if ``clip`` is sigma_0 rendered, 1 if sigma_1; AssertionError if it is neither."""
+        refs = [self.renderer.clip(query.id, w, query.SerializeToString()).read_bytes() for w in (0, 1)]
+        assert refs[0] != refs[1], "the two segments render alike: the test could not tell them apart"
+        assert clip in refs, "the served clip is neither segment of the query"
+        return refs.index(clip)
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def true_returns(query: pb.PreferenceQuery) -> tuple[float, float]:
+    return (float(np.frombuffer(query.seg0.rewards.data, "<f4").sum()),
+            float(np.frombuffer(query.seg1.rewards.data, "<f4").sum()))

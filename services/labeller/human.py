@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hmac
 import random
+import secrets
 import threading
 import time
 import zlib
@@ -16,9 +17,10 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Literal
 
-from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi import Depends, FastAPI, HTTPException, Query, Request
+from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 from services.bus import trend_pb2 as pb
 from services.bus.codec import decode_segment
@@ -44,9 +46,14 @@ def load_tokens(tokens: dict[str, str], tokens_file: str | None) -> dict[str, st
     return out
 
 
+LEASE_ID = r"^[0-9a-f]{32}$"
+
+
 class LabelIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     choice: Literal["left", "right", "equal", "skip"]
+    # The lease the page was shown (from /api/next): left/right mean what that lease's clips showed.
+    lease_id: str = Field(pattern=LEASE_ID)
 
 
 class ClipRenderer:
@@ -99,12 +106,15 @@ class ClipRenderer:
         self.pool.shutdown(wait=True)
 
 
-def build_app(store, cfg) -> FastAPI:
+def build_app(store, cfg, offer: tuple[str, ...] = ("pending",)) -> FastAPI:
+    """``offer``: the query statuses handed to annotators (a VLM labeller's fallback offers only the
+    queries it gave up on)."""
     hc = cfg.labeller.human
+    offer_sql = ",".join("?" * len(offer))
     tokens = load_tokens(hc.tokens, hc.tokens_file)
     task = cfg.env.task
     clips = ClipRenderer(task, store.path.parent / "clips", hc.clip_size, hc.clip_fps)
-    rng = random.Random()
+    rng = random.Random(hc.shuffle_seed)  # None: OS entropy; a seed makes tests' presentations repeatable
     lock = threading.Lock()
     app = FastAPI(title="TREND labelling", version="1",
                   description="Preference labelling for TREND: lease a query, watch both clips, answer.")
@@ -142,19 +152,26 @@ def build_app(store, cfg) -> FastAPI:
     def health() -> dict:
         return {"status": "ok", "task": task, **store.counts()}
 
+    def presentation(qid: int, lease_id: str) -> dict:
+        return {"lease_id": lease_id, "left_clip": f"/api/queries/{qid}/clip/left?lease={lease_id}",
+                "right_clip": f"/api/queries/{qid}/clip/right?lease={lease_id}"}
+
     @app.get("/api/next", summary="Lease the next query for this annotator",
              responses={204: {"description": "nothing to label right now"}})
     def next_query(who: str = Depends(annotator)):
         now = time.time()
         with lock, store.transaction() as db:
-            row = db.execute("SELECT query_id, swapped, expires FROM leases WHERE annotator=? AND expires>? "
+            row = db.execute("SELECT query_id, lease_id, expires FROM leases WHERE annotator=? AND expires>? "
                              "ORDER BY query_id LIMIT 1", (who, now)).fetchone()
+            if row is not None and row[1] is None:  # a lease written before leases had ids
+                row = (row[0], secrets.token_hex(16), row[2])
+                db.execute("UPDATE leases SET lease_id=? WHERE query_id=?", (row[1], row[0]))
             if row is None:
                 cand = db.execute(
                     "SELECT q.id FROM queries q LEFT JOIN labels l ON l.query_id=q.id "
                     "LEFT JOIN leases s ON s.query_id=q.id AND s.expires>? "
-                    "WHERE q.task=? AND l.seq IS NULL AND s.query_id IS NULL ORDER BY q.id LIMIT 1",
-                    (now, task)).fetchone()
+                    "WHERE q.task=? AND l.seq IS NULL AND s.query_id IS NULL AND q.status IN (" + offer_sql + ") "
+                    "ORDER BY q.id LIMIT 1", (now, task, *offer)).fetchone()
                 if cand is None and hc.overlap > 0:  # a second opinion, for agreement statistics
                     for (qid,) in db.execute(
                             "SELECT q.id FROM queries q JOIN labels l ON l.query_id=q.id "
@@ -167,28 +184,55 @@ def build_app(store, cfg) -> FastAPI:
                             break
                 if cand is None:
                     return Response(status_code=204)
-                row = (cand[0], int(rng.random() < 0.5), now + hc.lease_s)
-                db.execute("INSERT OR REPLACE INTO leases VALUES (?,?,?,?)", (row[0], who, row[1], row[2]))
+                # A fresh lease id per presentation: a page still showing an older one cannot answer for it.
+                row = (cand[0], secrets.token_hex(16), now + hc.lease_s)
+                db.execute("INSERT OR REPLACE INTO leases(query_id, annotator, swapped, expires, lease_id) "
+                           "VALUES (?,?,?,?,?)", (row[0], who, int(rng.random() < 0.5), row[2], row[1]))
             mine = db.execute("SELECT COUNT(*) FROM annotations WHERE annotator=?", (who,)).fetchone()[0]
             pending = db.execute("SELECT COUNT(*) FROM queries q LEFT JOIN labels l ON l.query_id=q.id "
                                  "WHERE l.seq IS NULL").fetchone()[0]
         qid = row[0]
-        return {"query_id": qid, "task": task, "instruction": task_spec(task).instruction,
-                "left_clip": f"/api/queries/{qid}/clip/left", "right_clip": f"/api/queries/{qid}/clip/right",
-                "lease_expires": row[2], "progress": {"labelled_by_you": mine, "pending": pending}}
+        return {"query_id": qid, "task": task, "instruction": task_spec(task).instruction, **presentation(qid, row[1]),
+                "lease_expires": row[2], "lease_s": hc.lease_s,
+                "progress": {"labelled_by_you": mine, "pending": pending}}
 
-    def lease_of(qid: int) -> tuple[str, int, float] | None:
-        r = store.execute("SELECT annotator, swapped, expires FROM leases WHERE query_id=?", (qid,))
-        return r[0] if r else None
+    def own_lease(db, qid: int | None, lease_id: str, who: str) -> tuple[int, int, float] | None:
+        """(query_id, swapped, expires) of this annotator's lease with this id, if it still exists. A
+        lease is replaced (new id) when someone leases the query again, and deleted when answered."""
+        sql = "SELECT query_id, swapped, expires FROM leases WHERE lease_id=? AND annotator=?"
+        row = db.execute(sql + ("" if qid is None else " AND query_id=?"),
+                         (lease_id, who) if qid is None else (lease_id, who, qid)).fetchone()
+        return tuple(row) if row else None
+
+    @app.post("/api/leases/{lease_id}/renew", summary="Keep holding a leased query while its clips are open",
+              responses={409: {"description": "the lease is gone: expired and leased again, or answered"}})
+    def renew(lease_id: str = PathParam(pattern=LEASE_ID), who: str = Depends(annotator)) -> dict:
+        with lock, store.transaction() as db:
+            lease = own_lease(db, None, lease_id, who)
+            if lease is None:
+                raise HTTPException(409, "this lease is no longer yours (it expired and the query was leased "
+                                         "again, or it was answered); load the next query")
+            expires = time.time() + hc.lease_s
+            db.execute("UPDATE leases SET expires=? WHERE lease_id=?", (expires, lease_id))
+        return {"query_id": lease[0], "lease_id": lease_id, "lease_expires": expires, "lease_s": hc.lease_s}
 
     @app.get("/api/queries/{qid}/clip/{side}", summary="One clip of a query as H.264 MP4",
-             response_class=FileResponse, responses={200: {"content": {"video/mp4": {}}}})
-    def clip(qid: int, side: Literal["left", "right"], who: str = Depends(annotator)):
+             response_class=FileResponse, responses={200: {"content": {"video/mp4": {}}},
+                                                     409: {"description": "the lease is not this annotator's"}})
+    def clip(qid: int, side: Literal["left", "right"], who: str = Depends(annotator),
+             lease: str | None = Query(None, pattern=LEASE_ID, description="the lease id from /api/next")):
         payload = store.query_payload(qid) if 0 <= qid < 2**63 else None
         if payload is None:
             raise HTTPException(404, "no such query")
-        lease = lease_of(qid)
-        swapped = bool(lease and lease[0] == who and lease[1])
+        if lease is not None:
+            with lock, store.transaction() as db:
+                held = own_lease(db, qid, lease, who)
+            if held is None:
+                raise HTTPException(409, "this lease is no longer yours; load the next query")
+            swapped = bool(held[1])
+        else:  # no lease named: the annotator's current lease, else the natural order
+            r = store.execute("SELECT swapped FROM leases WHERE query_id=? AND annotator=?", (qid, who))
+            swapped = bool(r and r[0][0])
         which = (1 if side == "left" else 0) if swapped else (0 if side == "left" else 1)
         try:
             path = clips.clip(qid, which, payload)
@@ -196,8 +240,9 @@ def build_app(store, cfg) -> FastAPI:
             raise HTTPException(422, f"query cannot be rendered: {e}") from None
         return FileResponse(path, media_type="video/mp4")
 
-    @app.post("/api/queries/{qid}/label", summary="Submit a label (idempotent)",
-              responses={404: {"description": "no such query"}, 409: {"description": "held or labelled by another"}})
+    @app.post("/api/queries/{qid}/label", summary="Submit a label for the presentation you were shown (idempotent)",
+              responses={404: {"description": "no such query"},
+                         409: {"description": "the lease is not (or no longer) yours, or the query is labelled"}})
     def submit(qid: int, body: LabelIn, who: str = Depends(annotator)) -> dict:
         if not 0 <= qid < 2**63:
             raise HTTPException(404, "no such query")
@@ -205,28 +250,33 @@ def build_app(store, cfg) -> FastAPI:
         with lock, store.transaction() as db:
             if db.execute("SELECT 1 FROM queries WHERE id=?", (qid,)).fetchone() is None:
                 raise HTTPException(404, "no such query")
-            lease = db.execute("SELECT annotator, swapped, expires FROM leases WHERE query_id=?", (qid,)).fetchone()
-            if lease and lease[0] != who and lease[2] > now:
-                raise HTTPException(409, "another annotator holds this query")
-            swapped = bool(lease and lease[0] == who and lease[1])
-            choice = {"equal": EQUAL, "skip": NOPREF}.get(body.choice)
-            if choice is None:  # undo the page's left/right swap
-                choice = (FIRST if body.choice == "left" else SECOND) if not swapped else \
-                    (SECOND if body.choice == "left" else FIRST)
-            mine = db.execute("SELECT choice, raw FROM annotations WHERE query_id=? AND annotator=?",
+            mine = db.execute("SELECT choice, raw, lease_id FROM annotations WHERE query_id=? AND annotator=?",
                               (qid, who)).fetchone()
             if mine is not None:
-                # the same button again is a resend (the page's swap is undone already in mine[0])
-                if mine[1] != body.choice:
+                # the same button for the same presentation again is a resend (its swap was undone then)
+                if mine[2] != body.lease_id or mine[1] != body.choice:
                     raise HTTPException(409, "you already labelled this query differently")
                 seq = db.execute("SELECT seq FROM labels WHERE query_id=?", (qid,)).fetchone()
                 return {"query_id": qid, "choice": pb.PreferenceLabel.Choice.Name(mine[0]), "seq": seq[0] if seq
                         else None, "idempotent": True}
+            lease = own_lease(db, qid, body.lease_id, who)
+            if lease is None:
+                # Never read with someone else's presentation: the lease named is gone or not this annotator's.
+                other = db.execute("SELECT annotator, expires FROM leases WHERE query_id=?", (qid,)).fetchone()
+                why = ("another annotator holds this query" if other and other[0] != who and other[1] > now
+                       else "this lease is no longer yours (it expired and the query was leased again, or it was "
+                            "answered)")
+                raise HTTPException(409, why)
+            swapped = bool(lease[1])
+            choice = {"equal": EQUAL, "skip": NOPREF}.get(body.choice)
+            if choice is None:  # undo the page's left/right swap
+                choice = (FIRST if body.choice == "left" else SECOND) if not swapped else \
+                    (SECOND if body.choice == "left" else FIRST)
             label = db.execute("SELECT seq FROM labels WHERE query_id=?", (qid,)).fetchone()
-            if label is not None and not (overlap_query(qid) and lease and lease[0] == who):
+            if label is not None and not overlap_query(qid):
                 raise HTTPException(409, "this query is already labelled")
-            db.execute("INSERT INTO annotations(query_id, annotator, choice, raw, created) VALUES (?,?,?,?,?)",
-                       (qid, who, choice, body.choice, now))
+            db.execute("INSERT INTO annotations(query_id, annotator, choice, raw, created, lease_id) "
+                       "VALUES (?,?,?,?,?,?)", (qid, who, choice, body.choice, now, body.lease_id))
             if label is None:
                 cur = db.execute("INSERT INTO labels(query_id, choice, source, annotator, raw, created) "
                                  "VALUES (?,?,?,?,?,?)", (qid, choice, "human", who, body.choice, now))

@@ -41,7 +41,8 @@ CREATE TABLE IF NOT EXISTS leases (
     query_id  INTEGER PRIMARY KEY REFERENCES queries(id),
     annotator TEXT NOT NULL,
     swapped   INTEGER NOT NULL,         -- left/right swapped on the page for this query
-    expires   REAL NOT NULL
+    expires   REAL NOT NULL,
+    lease_id  TEXT                      -- names this presentation; a submission must quote it
 );
 CREATE TABLE IF NOT EXISTS annotations (   -- every human answer, second opinions included
     id        INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -50,6 +51,7 @@ CREATE TABLE IF NOT EXISTS annotations (   -- every human answer, second opinion
     choice    INTEGER NOT NULL,
     raw       TEXT NOT NULL,              -- what the annotator pressed (left/right as shown)
     created   REAL NOT NULL,
+    lease_id  TEXT,                       -- the presentation it answered
     UNIQUE(query_id, annotator)
 );
 """
@@ -90,6 +92,9 @@ class LabelStore:
             self._db.execute("ALTER TABLE queries ADD COLUMN error TEXT")
         if "published" not in {r[1] for r in self._db.execute("PRAGMA table_info(labels)")}:
             self._db.execute("ALTER TABLE labels ADD COLUMN published INTEGER NOT NULL DEFAULT 0")
+        for table in ("leases", "annotations"):
+            if "lease_id" not in {r[1] for r in self._db.execute(f"PRAGMA table_info({table})")}:
+                self._db.execute(f"ALTER TABLE {table} ADD COLUMN lease_id TEXT")
 
     # ---- publishing: a label is committed first, published after (and again after a crash) ----
     def unpublished(self, limit: int = 1000) -> list[StoredLabel]:
