@@ -67,6 +67,9 @@ class LabellerService:
         self.label_queries: queue.Queue = queue.Queue()
         self.queryable = s.declare_queryable(self.keys.labels, self.label_queries.put)
         self.token = s.liveliness().declare_token(self.keys.alive("labeller", self.ident))
+        # Tells whether a label subscriber (a learner) is connected: a label put while none is, right
+        # after a restart, would be lost, so it stays unpublished until one is.
+        self.label_probe = s.declare_publisher(self.keys.label(0))
 
     def serve(self, until: float | None = None) -> None:
         self._open()
@@ -173,6 +176,8 @@ class LabellerService:
 
     def _publish_new(self) -> None:
         """Publish committed labels not yet published (after a crash too: the learner dedupes)."""
+        if not self.label_probe.matching_status.matching:
+            return
         labels = self.store.unpublished()
         for s in labels:
             self.session.put(self.keys.label(s.query_id), self._label_msg(s).SerializeToString())
