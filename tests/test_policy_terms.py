@@ -114,3 +114,102 @@ def test_q_normalisation_makes_the_bc_weight_independent_of_the_reward_scale():
     assert _bc_distance_after_updates(100.0, False) > 2 * _bc_distance_after_updates(1.0, False)
     same = _bc_distance_after_updates(1.0, True), _bc_distance_after_updates(100.0, True)
     assert same[1] == pytest.approx(same[0], rel=0.1)
+
+
+class _ConstCritic(torch.nn.Module):
+    """Q(s, a) = -||a - best||^2 for both twins: the critic's favourite action is ``best``."""
+
+    def __init__(self, best: torch.Tensor):
+        super().__init__()
+        self.best = best
+        self.offset = torch.nn.Parameter(torch.zeros(()))  # something for the critic step to train
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        q = -((act - self.best) ** 2).sum(-1) + self.offset
+        return torch.stack([q, q])
+
+
+def test_q_filter_keeps_only_demo_states_where_the_critic_rates_the_demo_action_higher():
+    from trend_core.sac import q_filter
+
+    actor = Actor(3, 2, hidden=8, layers=1, log_std_min=-5, log_std_max=2)
+    with torch.no_grad():  # the policy's mean action is 0 everywhere
+        actor.net[-1].weight.zero_()
+        actor.net[-1].bias.zero_()
+    critic = _ConstCritic(torch.tensor([0.5, 0.5]))
+    obs = torch.randn(3, 3)
+    demo = torch.tensor([[0.5, 0.5], [0.9, -0.9], [0.2, 0.3]])  # better, worse, better than the policy's 0
+    assert q_filter(critic, actor, obs, demo).tolist() == [1.0, 0.0, 1.0]
+    # the filtered BC term: rows that are kept, averaged over the whole demo batch
+    keep = q_filter(critic, actor, obs, demo)
+    expected = ((0.5**2 + 0.5**2) + 0 + (0.2**2 + 0.3**2)) / 3
+    assert float(bc_loss(actor, obs, demo, keep).detach()) == pytest.approx(expected)
+
+
+def test_q_filtered_bc_lets_go_of_a_demo_the_critic_rates_below_the_policy():
+    # The critic prefers action 0.7; the demo says -0.7. Unfiltered, lambda_BC = 4 pulls the policy
+    # towards the demo; filtered, the demo is rated worse than the policy on every state and is
+    # dropped, so the policy goes where the critic says.
+    obs = torch.randn(64, 5)
+    demo_act = torch.full((64, 2), -0.7)
+    batch = {"obs": obs, "act": demo_act, "next_obs": obs, "reward": torch.zeros(64), "not_done": torch.ones(64)}
+    final = {}
+    for filt in (False, True):
+        torch.manual_seed(0)
+        sac = SAC(5, 2, SACConfig(hidden=32, layers=2, critic_lr=1e-12, init_temperature=1e-6), torch.device("cpu"))
+        sac.critic = _ConstCritic(torch.tensor([0.7, 0.7]))
+        sac.critic_opt = torch.optim.SGD(sac.critic.parameters(), lr=0.0)
+        for _ in range(300):
+            info = sac.update(batch, obs, obs, demo_act, lambda_bc=4.0, filter_bc=filt)
+        with torch.no_grad():
+            final[filt] = float(sac.actor.mean_action(obs).mean())
+    assert final[False] < 0.1 and final[True] > 0.5
+    assert float(info["bc_kept"]) == 0.0
+
+
+def test_lambda_bc_schedule_is_linear_and_the_paper_constant_by_default():
+    from trend_core.config import TrendConfig
+    from trend_core.learner import TrendLearner
+
+    cfg = TrendConfig.model_validate({"bc": {"lambda_bc": 4.0}, "sac": {"hidden": 8, "layers": 1},
+                                      "reward": {"hidden": 8, "layers": 1}, "train": {"device": "cpu"}})
+    lrn = TrendLearner(cfg, 5, 2)
+    lrn.env_steps = 70_000
+    assert lrn.lambda_bc() == 4.0
+    cfg.bc.lambda_bc_end, cfg.bc.lambda_decay_steps = 1.0, 100_000
+    assert lrn.lambda_bc() == pytest.approx(4.0 - 3.0 * 0.7)
+    lrn.env_steps = 250_000
+    assert lrn.lambda_bc() == pytest.approx(1.0)
+
+
+def test_layernorm_critics_normalise_every_hidden_layer_per_twin():
+    from trend_core.sac import TwinCritic
+
+    torch.manual_seed(0)
+    critic = TwinCritic(5, 2, hidden=16, layers=2, layernorm=True)
+    seen = []
+    critic.norms[1].register_forward_hook(lambda _m, _i, out: seen.append(out))
+    with torch.no_grad():
+        critic.norms[1].weight[1].mul_(3.0)  # twin 1's own affine scale
+        q = critic(torch.randn(32, 5) * 100, torch.rand(32, 2))
+    assert q.shape == (2, 32)
+    h = seen[0]
+    assert torch.allclose(h[0].std(-1, unbiased=False), torch.ones(32), atol=1e-3)
+    assert torch.allclose(h[1].std(-1, unbiased=False), torch.full((32,), 3.0), atol=1e-2)
+    plain = TwinCritic(5, 2, hidden=16, layers=2)
+    assert plain.norms is None and set(critic.state_dict()) > set(plain.state_dict())
+
+
+def test_oracle_expert_buffer_keeps_the_demos_simulator_reward():
+    from trend_core.config import TrendConfig
+    from trend_core.demos import Demos
+    from trend_core.learner import TrendLearner
+
+    rng = np.random.default_rng(0)
+    demo = Demos("button-press-v3", [rng.standard_normal((11, 5)).astype(np.float32)],
+                 [rng.uniform(-1, 1, (10, 2)).astype(np.float32)], [np.arange(10, dtype=np.float32)], [True], [0])
+    for oracle, expected in ((True, np.arange(10)), (False, np.zeros(10))):
+        cfg = TrendConfig.model_validate({"train": {"oracle_reward": oracle, "device": "cpu"},
+                                          "sac": {"hidden": 8, "layers": 1}, "reward": {"hidden": 8, "layers": 1}})
+        lrn = TrendLearner(cfg, 5, 2, demo)
+        np.testing.assert_array_equal(lrn.expert.reward[:10], expected)

@@ -119,6 +119,9 @@ class SACConfig(_Section):
     updates_per_step: float = Field(1.0, gt=0)
     replay_capacity: int = Field(1_000_000, ge=1000)
     bf16: bool = False  # bf16 autocast for SAC updates
+    # Beyond the paper (off): LayerNorm after every hidden layer of both critics (RLPD, Ball et al.
+    # 2023), which bounds Q's growth when the critic is trained on few or off-distribution samples.
+    critic_layernorm: bool = False
 
     @model_validator(mode="after")
     def _log_std_order(self) -> SACConfig:
@@ -142,6 +145,14 @@ class BCConfig(_Section):
     # Beyond the paper (off): divide the SAC term by the batch's mean |Q| (TD3+BC's normalisation),
     # so lambda_bc weighs the BC term against a unit-scale RL term whatever r_hat's scale is.
     q_normalize: bool = False
+    # Beyond the paper (off): Q-filtered BC (Nair et al. 2018). The BC term counts only demo states
+    # where the critic rates the demo action above the policy's mean action, so the demo holds the
+    # policy while the learned reward cannot yet justify leaving it, and lets go where it can.
+    q_filter: bool = False
+    # Beyond the paper: lambda_BC moves linearly from lambda_bc to lambda_bc_end over
+    # lambda_decay_steps env steps (None: constant lambda_bc, the paper's).
+    lambda_bc_end: float | None = Field(None, ge=0)
+    lambda_decay_steps: int = Field(100_000, ge=1)
 
 
 class TrainConfig(_Section):

@@ -24,13 +24,15 @@ class Demos:
         return len(self.actions)
 
     def transitions(self) -> dict[str, np.ndarray]:
-        """Flattened (s, a, s') of every episode, for the expert buffer and BC."""
+        """Flattened (s, a, r, s') of every episode, for the expert buffer and BC (r: the simulator's)."""
         if not self.actions:
             return {"obs": np.zeros((0, 39), np.float32), "act": np.zeros((0, 4), np.float32),
-                    "next_obs": np.zeros((0, 39), np.float32), "terminal": np.zeros(0, bool)}
+                    "reward": np.zeros(0, np.float32), "next_obs": np.zeros((0, 39), np.float32),
+                    "terminal": np.zeros(0, bool)}
         return {
             "obs": np.concatenate([o[:-1] for o in self.obs]).astype(np.float32),
             "act": np.concatenate(self.actions).astype(np.float32),
+            "reward": np.concatenate(self.rewards).astype(np.float32),
             "next_obs": np.concatenate([o[1:] for o in self.obs]).astype(np.float32),
             "terminal": np.zeros(sum(len(a) for a in self.actions), bool),
         }

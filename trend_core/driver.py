@@ -18,6 +18,7 @@ from trend_core.demos import Demos, collect_demos
 from trend_core.envs import MetaWorldEnv
 from trend_core.learner import TrendLearner, resolve_device
 from trend_core.runfolder import RunFolder
+from trend_core.sac import as_floats
 from trend_core.segments import SegmentRecorder
 from trend_core.teacher import ScriptedTeacher
 
@@ -101,7 +102,7 @@ class Trainer:
         self.next_eval_at = 0
         self.next_ckpt_at = t.checkpoint_every
         self.update_credit = 0.0
-        self.last_update: dict[str, float] = {}
+        self.last_update: dict[str, torch.Tensor] = {}
         random_seed = t.seed_actions == "random" or (t.seed_actions == "auto" and self.learner.demos is None)
         self.random_seed_actions = random_seed
 
@@ -197,7 +198,7 @@ class Trainer:
             before = lrn.env_steps
             ep = self.run_episode(on_step)
             self.run.log("train", env_steps=lrn.env_steps, episode=self.episode, updates=lrn.sac.updates,
-                         labels=len(lrn.prefs), **ep, **self.last_update)
+                         labels=len(lrn.prefs), **ep, **as_floats(self.last_update))
             if bar is not None:
                 bar.update(lrn.env_steps - before)
                 bar.set_postfix(success=last_eval.get("success_rate"), labels=len(lrn.prefs), refresh=False)

@@ -21,7 +21,7 @@ import torch
 from trend_core.config import TrendConfig
 from trend_core.demos import Demos
 from trend_core.queries import SegmentPool, sample_queries
-from trend_core.replay import ReplayBuffer, concat_batches, expert_fraction, to_tensors
+from trend_core.replay import ReplayBuffer, concat_batches, expert_fraction, linear_schedule, to_tensors
 from trend_core.reward import RewardEnsemble, ranking_agreement
 from trend_core.reward_training import PreferenceDataset, RewardTrainer, RoundStats
 from trend_core.sac import SAC
@@ -66,8 +66,10 @@ class TrendLearner:
         if self.demos is not None:
             t = self.demos.transitions()
             self.expert = ReplayBuffer(obs_dim, act_dim, max(len(t["obs"]), 1000))
-            self.expert.add_batch(t["obs"], t["act"], t["next_obs"], np.zeros(len(t["obs"]), np.float32),
-                                  t["terminal"])
+            # r_hat relabels these after every reward round; the oracle has none and keeps the
+            # simulator's reward the demos were recorded with (what its critic sees when they enter it).
+            reward = t["reward"] if cfg.train.oracle_reward else np.zeros(len(t["obs"]), np.float32)
+            self.expert.add_batch(t["obs"], t["act"], t["next_obs"], reward, t["terminal"])
         self.env_steps = 0
         self.reward_rounds = 0
         self.feedback_used = 0  # queries answered with a usable label
@@ -237,7 +239,14 @@ class TrendLearner:
         bc = self.cfg.bc
         return expert_fraction(self.env_steps, bc.alpha_start, bc.alpha_end, bc.alpha_decay_steps)
 
-    def update(self) -> dict[str, float]:
+    def lambda_bc(self) -> float:
+        """lambda_BC now: the paper's constant, or its linear schedule (bc.lambda_bc_end)."""
+        bc = self.cfg.bc
+        if bc.lambda_bc_end is None:
+            return bc.lambda_bc
+        return linear_schedule(self.env_steps, bc.lambda_bc, bc.lambda_bc_end, bc.lambda_decay_steps)
+
+    def update(self) -> dict[str, torch.Tensor]:
         """One SAC step; with demos, alpha(t) of the batch is demo data for the BC term."""
         cfg = self.cfg
         bs = cfg.sac.batch_size
@@ -249,7 +258,8 @@ class TrendLearner:
             critic_np = concat_batches(rb, eb) if cfg.bc.expert_in_critic else rb
             crit, e = to_tensors(critic_np, self.device), to_tensors(eb, self.device)
             actor_obs = crit["obs"][: bs - n_exp]
-            info = self.sac.update(crit, actor_obs, e["obs"], e["act"], cfg.bc.lambda_bc, cfg.bc.q_normalize)
+            info = self.sac.update(crit, actor_obs, e["obs"], e["act"], self.lambda_bc(), cfg.bc.q_normalize,
+                                   cfg.bc.q_filter)
         else:
             crit = to_tensors(rb, self.device)
             info = self.sac.update(crit, crit["obs"])

@@ -8,10 +8,15 @@ import numpy as np
 import torch
 
 
+def linear_schedule(step: int, start: float, end: float, steps: int) -> float:
+    """start at step 0, end from ``steps`` on, linear in between."""
+    frac = min(max(step, 0) / steps, 1.0)
+    return start + (end - start) * frac
+
+
 def expert_fraction(step: int, start: float = 0.5, end: float = 0.25, decay_steps: int = 50_000) -> float:
     """alpha(t): share of each batch from the demos, linear from start to end over decay_steps."""
-    frac = min(max(step, 0) / decay_steps, 1.0)
-    return start + (end - start) * frac
+    return linear_schedule(step, start, end, decay_steps)
 
 
 class ReplayBuffer:

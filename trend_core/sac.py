@@ -1,9 +1,14 @@
 """Soft Actor-Critic with the behaviour-cloning regulariser of TREND (eqs. 6-7).
 
     L_actor = E_{s~replay}[ alpha * log pi(a|s) - min_i Q_i(s, a) ]  +  lambda_BC * E_{(s,a)~demos} ||mu(s) - a||^2
-    (bc.q_normalize, beyond the paper: the first term divided by E|min_i Q_i| as in TD3+BC)
     L_critic = sum_i E[(Q_i(s,a) - y)^2],  y = r_hat + gamma * not_done * (min_i Q'_i(s', a') - alpha * log pi(a'|s'))
     L_alpha = E[ -log_alpha * (log pi(a|s) + target_entropy) ]
+
+Options beyond the paper (each off by default, each a config key):
+    bc.q_normalize   the SAC term divided by E|min_i Q_i| (TD3+BC), so lambda_BC does not depend on r_hat's scale
+    bc.q_filter      the BC term only on demo states where min_i Q_i(s, a_demo) > min_i Q_i(s, mu(s))
+                     (Nair et al. 2018): the demo holds the policy only where the critic still rates it higher
+    sac.critic_layernorm  LayerNorm after every hidden layer of the critics (RLPD, Ball et al. 2023)
 
 The twin critics are one module with batched weights (one matmul per layer for both).
 """
@@ -37,19 +42,35 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
 
+class EnsembleLayerNorm(nn.Module):
+    """LayerNorm over the features with a separate affine transform per ensemble member."""
+
+    def __init__(self, e: int, dim: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(e, 1, dim))
+        self.bias = nn.Parameter(torch.zeros(e, 1, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)
+
+
 class TwinCritic(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int, layers: int, n: int = 2):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, layers: int, n: int = 2, layernorm: bool = False):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers
         self.n = n
         self.layers = nn.ModuleList(EnsembleLinear(n, a, b) for a, b in zip(dims[:-1], dims[1:], strict=True))
+        self.norms = nn.ModuleList(EnsembleLayerNorm(n, hidden) for _ in range(layers)) if layernorm else None
         self.out = EnsembleLinear(n, hidden, 1)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """(n, B) Q-values."""
         x = torch.cat([obs, act], -1).unsqueeze(0).expand(self.n, -1, -1)
-        for layer in self.layers:
-            x = F.relu(layer(x))
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if self.norms is not None:
+                x = self.norms[i](x)
+            x = F.relu(x)
         return self.out(x).squeeze(-1)
 
 
@@ -81,9 +102,25 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
-def bc_loss(actor: Actor, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-    """Eq. 6: E ||pi(s) - a||^2 with pi(s) the deterministic (mean) action; summed over action dims."""
-    return ((actor.mean_action(obs) - act) ** 2).sum(-1).mean()
+def bc_loss(actor: Actor, obs: torch.Tensor, act: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 6: E ||pi(s) - a||^2 with pi(s) the deterministic (mean) action; summed over action dims.
+    ``weight`` (0/1 per demo row, the Q-filter) zeroes rows; the mean stays over the whole demo batch,
+    so the term fades as the policy overtakes the demo (Nair et al. 2018)."""
+    per_row = ((actor.mean_action(obs) - act) ** 2).sum(-1)
+    return (per_row if weight is None else per_row * weight).mean()
+
+
+def q_filter(critic: TwinCritic, actor: Actor, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """1.0 where the critic rates the demo action above the policy's own mean action, else 0.0."""
+    with torch.no_grad():
+        q_demo = critic(obs, act).min(0).values
+        q_pi = critic(obs, actor.mean_action(obs)).min(0).values
+        return (q_demo > q_pi).float()
+
+
+def as_floats(info: dict[str, torch.Tensor | float]) -> dict[str, float]:
+    """An update's diagnostics as plain floats: read only when logged, so no update waits on them."""
+    return {k: float(v) for k, v in info.items()}
 
 
 def critic_target(reward: torch.Tensor, not_done: torch.Tensor, next_q: torch.Tensor,
@@ -98,15 +135,20 @@ class SAC:
         self.cfg = cfg
         self.device = device
         self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.layers, cfg.log_std_min, cfg.log_std_max).to(device)
-        self.critic = TwinCritic(obs_dim, act_dim, cfg.hidden, cfg.layers).to(device)
-        self.critic_target = TwinCritic(obs_dim, act_dim, cfg.hidden, cfg.layers).to(device)
+        ln = cfg.critic_layernorm
+        self.critic = TwinCritic(obs_dim, act_dim, cfg.hidden, cfg.layers, layernorm=ln).to(device)
+        self.critic_target = TwinCritic(obs_dim, act_dim, cfg.hidden, cfg.layers, layernorm=ln).to(device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(cfg.init_temperature), device=device, requires_grad=True)
         self.target_entropy = -float(act_dim)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        # foreach: a few multi-tensor kernels per step instead of ~10 ops per parameter, and the
+        # same bits as the per-parameter loop (fused Adam is faster still but rounds differently).
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, foreach=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, foreach=True)
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.critic_target.parameters())
         self.updates = 0
 
     @property
@@ -126,11 +168,13 @@ class SAC:
 
     def update(self, critic_batch: dict[str, torch.Tensor], actor_obs: torch.Tensor,
                bc_obs: torch.Tensor | None = None, bc_act: torch.Tensor | None = None,
-               lambda_bc: float = 0.0, q_normalize: bool = False) -> dict[str, float]:
+               lambda_bc: float = 0.0, q_normalize: bool = False, filter_bc: bool = False) -> dict[str, torch.Tensor]:
         """One SAC(+BC) step. The critic trains on critic_batch, the actor's SAC term on actor_obs,
-        its BC term on (bc_obs, bc_act); q_normalize divides the SAC term by mean |Q| (no gradient)."""
+        its BC term on (bc_obs, bc_act); q_normalize divides the SAC term by mean |Q| (no gradient);
+        filter_bc keeps the BC term only where Q rates the demo action higher (:func:`q_filter`).
+        Returns detached tensors (:func:`as_floats` reads them when they are logged)."""
         cfg = self.cfg
-        info: dict[str, float] = {}
+        info: dict[str, torch.Tensor] = {}
         with self._autocast():
             with torch.no_grad():
                 next_a, next_logp, _ = self.actor.sample(critic_batch["next_obs"])
@@ -142,7 +186,7 @@ class SAC:
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
-        info["critic_loss"] = critic_loss.item()
+        info["critic_loss"] = critic_loss.detach()
 
         if self.updates % cfg.actor_update_every == 0:
             with self._autocast():
@@ -153,9 +197,12 @@ class SAC:
                 q_scale = q_pi.detach().abs().mean().clamp(min=1e-3) if q_normalize else None
                 total = actor_loss if q_scale is None else actor_loss / q_scale
                 if bc_obs is not None and lambda_bc > 0 and len(bc_obs) > 0:
-                    l_bc = bc_loss(self.actor, bc_obs, bc_act).float()
+                    keep = q_filter(self.critic, self.actor, bc_obs, bc_act) if filter_bc else None
+                    l_bc = bc_loss(self.actor, bc_obs, bc_act, keep).float()
                     total = total + lambda_bc * l_bc
-                    info["bc_loss"] = l_bc.item()
+                    info["bc_loss"] = l_bc.detach()
+                    if keep is not None:
+                        info["bc_kept"] = keep.mean()
             self.actor_opt.zero_grad(set_to_none=True)
             total.backward()
             self.actor_opt.step()
@@ -163,14 +210,13 @@ class SAC:
             self.alpha_opt.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_opt.step()
-            info.update(actor_loss=actor_loss.item(), alpha=self.alpha.item(), entropy=-logp.mean().item())
+            info.update(actor_loss=actor_loss.detach(), alpha=self.alpha.detach(), entropy=-logp.detach().mean())
             if q_scale is not None:
-                info["q_scale"] = q_scale.item()
+                info["q_scale"] = q_scale
 
         if self.updates % cfg.target_update_every == 0:
             with torch.no_grad():
-                for p, tp in zip(self.critic.parameters(), self.critic_target.parameters(), strict=True):
-                    tp.lerp_(p, cfg.tau)
+                torch._foreach_lerp_(self._target_params, self._critic_params, cfg.tau)
         self.updates += 1
         return info
 

@@ -17,17 +17,18 @@ import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from services.bus import trend_pb2 as pb
-from services.bus.codec import BadMessage, DropCounter, decode_segment, encode_segment, label_to_y, parse
+from services.bus.codec import NO_PREFERENCE, BadMessage, DropCounter, decode_segment, encode_segment, label_to_y, parse
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
+from services.learner.recovery import LabelFetcher, Recovery
 from trend_core.driver import load_demos
 from trend_core.envs import MetaWorldEnv
 from trend_core.learner import TrendLearner, resolve_device
 from trend_core.runfolder import RunFolder, write_json_atomic
+from trend_core.sac import as_floats
 
 
 class LearnerService:
@@ -51,7 +52,13 @@ class LearnerService:
         self.episode_returns: dict[str, float] = {}
         self.episode_success: dict[str, bool] = {}
         self.seg_versions: dict[str, tuple[int, int]] = {}  # actor -> (first, latest) policy version seen
-        self.label_seq = 0  # highest labeller seq seen
+        # Every label with a seq up to label_seq is held (the cursor a resume asks "since"); while a
+        # recovery pages, live labels only raise live_seq, so a checkpoint never skips unfetched ones.
+        self.label_seq = 0
+        self.live_seq = 0
+        self.recovery = Recovery()
+        self.evicted = {"labels": 0, "used": 0}  # labels that came after their segments left the pool
+        self.awaiting: dict[int, tuple[int, float]] = {}  # query id -> (seq, y): evicted, stored query asked for
         self.round_deadline: float | None = None
         self.round_retry_at = 0.0
         self.labellers: set[str] = set()
@@ -81,6 +88,7 @@ class LearnerService:
         self.control_pub = s.declare_publisher(k.control)
         self.query_pub = s.declare_publisher(f"{k.root}/query/**")
         self.token = s.liveliness().declare_token(k.alive("learner", "learner"))
+        self.fetcher = LabelFetcher(s, k.labels)
         self._snapshot: bytes | None = None
 
     def _close(self) -> None:
@@ -103,9 +111,7 @@ class LearnerService:
                 self.run.clear()
                 self.run.write_config(self.cfg)
                 # A learner killed before its first checkpoint still gets the labels already paid for.
-                recovered = self._fetch_stored_labels(attempts=4)
-                if recovered:
-                    self.run.log("recovered", env_steps=0, recovered_labels=recovered)
+                self.recovery.start(self.label_seq)
                 losses = self.learner.pretrain_bc()
                 if losses:
                     self.run.log("bc_pretrain", env_steps=0, steps=len(losses), first_loss=losses[0],
@@ -127,7 +133,7 @@ class LearnerService:
     def state_dict(self) -> dict:
         return {"learner": self.learner.state_dict(),
                 "service": {"label_seq": self.label_seq, "received": dict(self.received),
-                            "last_seq": dict(self.last_seq)},
+                            "last_seq": dict(self.last_seq), "evicted": dict(self.evicted)},
                 "config": self.cfg.model_dump()}
 
     def checkpoint(self) -> Path:
@@ -145,47 +151,80 @@ class LearnerService:
         self.learner.load_state_dict(s["learner"])
         svc = s["service"]
         self.label_seq, self.received, self.last_seq = svc["label_seq"], svc["received"], svc["last_seq"]
+        self.evicted = dict(svc.get("evicted", self.evicted))
+        self.live_seq = self.label_seq
         self.run.truncate_metrics_after(self.learner.env_steps)
-        recovered = self._fetch_stored_labels()
+        # Labels stored since the checkpoint come in the background, page by page, as soon as the
+        # labeller answers (it may be down or still starting); SAC does not wait for them.
+        self.recovery.start(self.label_seq)
         if self.learner.pending:  # a round was open at the checkpoint: give its labels time to come
             self.round_deadline = time.time() + self.cfg.learner.label_timeout_s
             self.round_started = time.time()
             self.round_labels = 0
-        self.run.log("resume", env_steps=self.learner.env_steps, checkpoint=str(path), labels=len(self.learner.prefs),
-                     recovered_labels=recovered)
+        self.run.log("resume", env_steps=self.learner.env_steps, checkpoint=str(path), labels=len(self.learner.prefs))
         return True
 
-    def _fetch_stored_labels(self, attempts: int = 20) -> int:
-        """Every label the labeller stored after our checkpoint (it may still be starting)."""
-        for _ in range(attempts):
-            # Consolidation off: every reply has the same key, and Zenoh's default would keep only one.
-            replies = list(self.session.get(f"{self.keys.labels}?since={self.label_seq}", timeout=5.0,
-                                            consolidation=zenoh.ConsolidationMode.NONE))
-            oks = [r.ok for r in replies if r.ok is not None]
-            if oks:
-                n = 0
-                for ok in oks:
-                    n += self._on_label_record(ok.payload.to_bytes())
-                return n
-            time.sleep(0.5)
-        return 0
+    # ---- stored labels: recovery and evicted segments ------------------------------------
+    def _segments_gone(self, qid: int) -> bool:
+        q = self.learner.pending.get(qid) or self.learner.late.get(qid)
+        pool = self.learner.pool.segments
+        return q is not None and (q.seg0 not in pool or q.seg1 not in pool)
 
-    def _on_label_record(self, payload: bytes) -> int:
+    def _drain_fetches(self) -> None:
+        self.recovery.poll(self.fetcher)
+        for page in self.fetcher.done():
+            if page.bad:
+                self.drops.add("label_record:undecodable", page.bad)
+            n = sum(self._on_label_record(rec) for rec in page.records)
+            if page.tag == "evicted":
+                if not page.answered:  # the labeller did not answer (yet): ask again
+                    self._ask_evicted(page.since)
+                    continue
+                for qid, (seq, y) in list(self.awaiting.items()):
+                    if seq == page.since + 1:  # answered without it: the segments are gone for good
+                        del self.awaiting[qid]
+                        self.evicted["labels"] += 1
+                        self.learner.add_labels({qid: y})
+                continue
+            self.recovery.recovered += n
+            if page.records:
+                self.label_seq = max(self.label_seq, self.recovery.cursor, *(r.label.seq for r in page.records))
+            if self.recovery.on_page(page):
+                self.label_seq = max(self.label_seq, self.live_seq)
+                self.run.log("recovered", env_steps=self.learner.env_steps, recovered_labels=self.recovery.recovered,
+                             labels=len(self.learner.prefs), label_seq=self.label_seq,
+                             wait_s=time.time() - self.recovery.started, attempts=self.recovery.attempts)
+
+    def _ask_evicted(self, since: int) -> None:
+        self.fetcher.ask(since, "evicted", limit=1)
+
+    def _on_label_record(self, rec: pb.LabelRecord) -> int:
+        """One stored label (with its query, when the labeller still has it); how many pairs it added."""
         try:
-            rec = parse(pb.LabelRecord, payload)
-            if not rec.HasField("label"):  # the labeller's "no more" marker
-                return 0
             lab = rec.label
+            if lab.run != self.cfg.run:
+                raise BadMessage("wrong_run", lab.run)
             y = label_to_y(lab)
-            self.label_seq = max(self.label_seq, lab.seq)
-            if lab.query_id in self.learner.pending or lab.query_id in self.learner.late:
-                return self.learner.add_labels({lab.query_id: y})
-            if not rec.HasField("query"):
-                return 0
+            qid = lab.query_id
+            self.awaiting.pop(qid, None)
+            known = qid in self.learner.pending or qid in self.learner.late
+            if known and not (y != NO_PREFERENCE and self._segments_gone(qid)):
+                if qid in self.learner.pending:
+                    self.round_labels += 1
+                return self.learner.add_labels({qid: y})
+            if known:
+                self.evicted["labels"] += 1
+            if not rec.HasField("query") or qid in self.learner.labels_seen:
+                return self.learner.add_labels({qid: y}) if known else 0
             q = rec.query
             seg0 = decode_segment(q.seg0, self.cfg.run, self.obs_dim, self.act_dim)
             seg1 = decode_segment(q.seg1, self.cfg.run, self.obs_dim, self.act_dim)
-            return int(self.learner.add_recovered_label(lab.query_id, seg0, seg1, y))
+            if known and qid in self.learner.pending:
+                self.round_labels += 1
+            used = int(self.learner.add_recovered_label(qid, seg0, seg1, y))
+            if known:
+                self.evicted["used"] += used
+            return used
         except BadMessage as e:
             self.drops.add(f"label_record:{e.reason}")
             return 0
@@ -198,6 +237,7 @@ class LearnerService:
             self._drain_events()
             self._drain_segments()
             self._drain_labels()
+            self._drain_fetches()
             self._drain_evals()
             self._answer_policy_queries()
             self._reward_round()
@@ -231,6 +271,8 @@ class LearnerService:
             if "PUT" in kind:
                 if group is not None:
                     group.add(ident)
+                if role == "labeller":  # a (re)started labeller: fetch what we may have missed meanwhile
+                    self.recovery.start(self.label_seq)
                 self.run.log("joined", env_steps=self.learner.env_steps, role=role, id=ident)
             else:
                 if group is not None:
@@ -261,7 +303,7 @@ class LearnerService:
                              updates=self.learner.sac.updates, labels=len(self.learner.prefs),
                              episode_return=self.episode_returns.pop(a),
                              episode_success=float(self.episode_success.pop(a)),
-                             **getattr(self, "last_info", {}))
+                             **as_floats(getattr(self, "last_info", {})))
             first, _ = self.seg_versions.get(a, (seg.policy_version, 0))
             self.seg_versions[a] = (first, seg.policy_version)
 
@@ -275,8 +317,20 @@ class LearnerService:
             except BadMessage as e:
                 self.drops.add(f"label:{e.reason}")
                 continue
-            self.label_seq = max(self.label_seq, lab.seq)
-            if self.learner.add_labels({lab.query_id: y}) or y < 0:
+            self.live_seq = max(self.live_seq, lab.seq)
+            if not self.recovery.active:
+                if lab.seq > self.label_seq + 1:  # labels in between never reached us: fetch them
+                    self.recovery.start(self.label_seq)
+                else:
+                    self.label_seq = max(self.label_seq, lab.seq)
+            qid = lab.query_id
+            if y != NO_PREFERENCE and self._segments_gone(qid):
+                # Its segments left the pool: the labeller's stored query still carries them.
+                if qid not in self.awaiting:
+                    self.awaiting[qid] = (lab.seq, y)
+                    self._ask_evicted(lab.seq - 1)
+                continue
+            if self.learner.add_labels({qid: y}) or y < 0:
                 self.round_labels += 1
 
     def _drain_evals(self) -> None:
@@ -408,6 +462,8 @@ class LearnerService:
             "success_rate": getattr(self, "last_eval", {}).get("success_rate"),
             "actors": sorted(self.live_actors), "received": dict(self.received), "dropped": self.drops.snapshot(),
             "segment_versions": {a: list(v) for a, v in self.seg_versions.items()},
-            "label_seq": self.label_seq, "final": final, "done": self.done, "time": time.time(), **extra,
+            "label_seq": self.label_seq, "recovering": self.recovery.active,
+            "labels_evicted": self.evicted["labels"], "labels_evicted_used": self.evicted["used"],
+            "final": final, "done": self.done, "time": time.time(), **extra,
         }
         write_json_atomic(self.run.path / "status.json", self.status)
