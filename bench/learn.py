@@ -1,5 +1,6 @@
-"""Learning benchmark: a grid of method x task x eps x seed on `trend train`, with a summary table
-and the paper's figures (success vs env steps, mean +- std over seeds; clean-label ratio).
+"""Learning benchmark: a grid of method x task x eps x seed on `trend train`, a JSON report built
+from the run folders, the README's table, and the paper's figures (success vs env steps, mean +- std
+over seeds; clean-label ratio).
 
 Methods (the paper's Figures 2, 3 and 5):
   trend         tri-teaching + demos + BC regulariser (TREND)
@@ -11,8 +12,15 @@ Methods (the paper's Figures 2, 3 and 5):
   oracle        SAC + BC on the simulator's true reward, no labels (the ceiling for any labeller)
 
     python bench/learn.py --quick                                   # < 1 minute, smoke-sized
-    python bench/learn.py --protocol cpu                            # README's CPU protocol (~35 min)
+    python bench/learn.py --protocol cpu                            # the CPU protocol (README)
+    python bench/learn.py --protocol cpu --report-only              # rebuild JSON/table/plot from finished runs
     python bench/learn.py --protocol gpu                            # the paper's settings, for a GPU
+
+Runs are resumable and never repeated: a run folder whose `bench_run.json` says it finished with the
+same settings is read, not re-run, so a grid can be spread over several sessions (`--seeds` a few at a
+time) and the report always covers every finished run in the output folder. The report
+(`--json`, by default bench/results/learn_<protocol>.json) holds every run's figures and exact
+config, the paired differences between methods over the seeds both have, and a "summary" block.
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import re
 import subprocess
 import sys
 import time
@@ -39,21 +48,24 @@ METHODS: dict[str, list[str]] = {
     "oracle": ["train.oracle_reward=true", "bc.enabled=true"],
 }
 
+# The 20k-step protocol of the earlier README table (kept so those figures stay reproducible).
+CPU_20K = ["train.torch_threads=1", "train.eval_every=2500", "sac.seed_steps=5000",
+           "reward.num_interact=2500", "reward.reward_batch=200", "reward.max_feedback=1200",
+           "sac.init_temperature=0.01", "reward.reinit_each_round=true", "reward.warmup_epochs=10"]
+
 PROTOCOLS = {
-    # 2-core CPU: Button-Press, eps 0.4, 1 demo, 20k env steps. The first 5k act with the BC policy
-    # (PEBBLE's first feedback also comes after 10k seed + unsupervised steps), then 200 queries every
-    # 2.5k steps (1,200 labels). Choices for the short budget, applied to every method alike (see
-    # README): SAC's initial temperature 0.01 instead of PEBBLE's 0.1, which at alpha_lr 1e-4 would keep
-    # the entropy bonus above r_hat's scale for the whole run; fresh reward models every round, so
-    # models do not select the pairs that confirm what they learned before; and co-teaching's keep-rate
-    # warm-up (1 -> gamma over each round's first 10 epochs) so untrained models do not select at random.
-    # (20 epochs with a 5-epoch warm-up trains on cleaner labels but did worse on success here: README.)
-    # Batch 256 with bf16 autocast; two runs at a time, one torch thread each.
-    "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2],
-            "methods": ["trend", "pebble", "bc"], "steps": 20_000, "parallel": 2, "final_episodes": 100,
-            "set": ["train.torch_threads=1", "train.eval_every=2500", "sac.seed_steps=5000",
-                    "reward.num_interact=2500", "reward.reward_batch=200", "reward.max_feedback=1200",
-                    "sac.init_temperature=0.01", "reward.reinit_each_round=true", "reward.warmup_epochs=10"]},
+    # 2-core CPU, the earlier protocol: Button-Press, eps 0.4, 1 demo, 20k env steps. The first 5k act
+    # with the BC policy, then 200 queries every 2.5k steps (1,200 labels). SAC's initial temperature
+    # 0.01 instead of PEBBLE's 0.1; fresh reward models every round with co-teaching's keep-rate
+    # warm-up. Batch 256 with bf16 autocast (configs/quickstart.toml); two runs at a time, one thread each.
+    "cpu-20k": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2],
+                "methods": ["trend", "pebble", "bc"], "steps": 20_000, "parallel": 2, "final_episodes": 100,
+                "set": CPU_20K},
+    # The oracle-calibrated CPU protocol (README): the budget at which SAC + BC on the true reward
+    # reaches >= 90% re-evaluated success; the rest as cpu-20k, queries every 5k steps.
+    "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2, 3, 4],
+            "methods": ["oracle", "trend", "pebble", "bc"], "steps": 100_000, "parallel": 2, "final_episodes": 100,
+            "set": [*CPU_20K, "train.eval_every=5000", "train.checkpoint_every=10000", "train.checkpoint_keep=10"]},
     # The paper's settings as far as it states them (PEBBLE's otherwise): 1M steps, batch 512, fp32,
     # 100 queries every 5k steps; all three tasks and noise levels, five seeds.
     "gpu": {"config": "configs/button-press.toml", "tasks": ["button-press-v3", "drawer-open-v3", "hammer-v3"],
@@ -67,22 +79,51 @@ PROTOCOLS = {
                       "bc.pretrain_steps=200", "sac.batch_size=64"]},
 }
 
+RUN_RECORD = "bench_run.json"  # in each run folder: how it was run, how long it took, its re-evaluation
+
+
+def run_name(method: str, task: str, eps: float, seed: int) -> str:
+    return f"{method}_{task}_eps{eps:g}_s{seed}"
+
 
 def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: int, steps: int,
-            extra: list[str], final_episodes: int = 0) -> dict:
-    run_dir = out / f"{method}_{task}_eps{eps:g}_s{seed}"
+            extra: list[str], final_episodes: int = 0, checkpoint_curve: bool = False) -> dict:
+    """Train one run (or read it back if it already finished with the same settings) and re-evaluate
+    its final policy on ``final_episodes`` fresh episodes (and, with ``checkpoint_curve``, every
+    checkpoint it kept)."""
+    run_dir = out / run_name(method, task, eps, seed)
     sets = [f"run={method}", f"env.task={task}", f"teacher.eps={eps}", f"train.seed={seed}", *extra,
             *METHODS[method]]
     args = [sys.executable, "-m", "services.cli", "train", "-c", str(ROOT / config), "--run-dir", str(run_dir),
             "--steps", str(steps), "--no-progress"]
     for s in sets:
         args += ["--set", s]
-    t0 = time.time()
-    with open(out / f"{run_dir.name}.log", "wb") as log:
-        rc = subprocess.run(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode
-    reeval = final_reeval(run_dir, final_episodes) if rc == 0 and final_episodes else None
-    return {"method": method, "task": task, "eps": eps, "seed": seed, "run_dir": str(run_dir), "rc": rc,
-            "wall_s": time.time() - t0, "final_reeval": reeval}
+    record_path = run_dir / RUN_RECORD
+    done = json.loads(record_path.read_text()) if record_path.exists() else None
+    if done is None or done.get("rc") != 0 or done.get("args") != args[3:]:
+        t0 = time.time()
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with open(out / f"{run_dir.name}.log", "ab") as log:
+            rc = subprocess.run(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode
+        done = {"rc": rc, "args": args[3:], "wall_s": time.time() - t0, "command": " ".join(args[3:])}
+        record_path.write_text(json.dumps(done, indent=1))
+    if done["rc"] == 0 and final_episodes and done.get("final_episodes") != final_episodes:
+        done["final_reeval"] = final_reeval(run_dir, final_episodes)
+        done["final_episodes"] = final_episodes
+        record_path.write_text(json.dumps(done, indent=1))
+    if done["rc"] == 0 and checkpoint_curve and final_episodes and "reeval_curve" not in done:
+        done["reeval_curve"] = checkpoint_reevals(run_dir, final_episodes)
+        record_path.write_text(json.dumps(done, indent=1))
+    return {"method": method, "task": task, "eps": eps, "seed": seed, "run_dir": str(run_dir), **done}
+
+
+def _trend_eval(ckpts: list[Path], episodes: int) -> list[dict]:
+    res = subprocess.run([sys.executable, "-m", "services.cli", "eval", *map(str, ckpts), "--episodes", str(episodes),
+                          "--threads", "1"], cwd=ROOT, capture_output=True, text=True)
+    if res.returncode != 0:
+        print(f"trend eval failed on {ckpts}: {res.stderr.strip()[-500:]}", file=sys.stderr)
+        return []
+    return [json.loads(line) for line in res.stdout.strip().splitlines()]
 
 
 def final_reeval(run_dir: Path, episodes: int) -> float | None:
@@ -91,14 +132,16 @@ def final_reeval(run_dir: Path, episodes: int) -> float | None:
     from trend_core.runfolder import RunFolder
 
     ckpt = RunFolder(run_dir).latest_checkpoint()
-    if ckpt is None:
-        return None
-    res = subprocess.run([sys.executable, "-m", "services.cli", "eval", str(ckpt), "--episodes", str(episodes),
-                          "--threads", "1"], cwd=ROOT, capture_output=True, text=True)
-    if res.returncode != 0:
-        print(f"trend eval failed on {ckpt}: {res.stderr.strip()[-500:]}", file=sys.stderr)
-        return None
-    return float(json.loads(res.stdout.strip().splitlines()[-1])["success_rate"])
+    out = _trend_eval([ckpt], episodes) if ckpt is not None else []
+    return float(out[-1]["success_rate"]) if out else None
+
+
+def checkpoint_reevals(run_dir: Path, episodes: int) -> list[list[float]]:
+    """[env steps, success] of every kept checkpoint on ``episodes`` fresh episodes: what the same run
+    would have ended at with a smaller budget (the runs are deterministic, so a shorter run is the
+    prefix of a longer one) - the oracle's calibration curve."""
+    ckpts = sorted((run_dir / "checkpoints").glob("ckpt_*.pt"))
+    return [[int(r["env_steps"]), float(r["success_rate"])] for r in _trend_eval(ckpts, episodes)]
 
 
 def _mean(values) -> float | None:
@@ -108,6 +151,7 @@ def _mean(values) -> float | None:
 
 
 def summarise(run: dict, budgets: list[int]) -> dict:
+    """One run's figures, from its run folder."""
     from services.plot import load_run
 
     data = load_run(Path(run["run_dir"]))
@@ -119,10 +163,125 @@ def summarise(run: dict, budgets: list[int]) -> dict:
         succ) else None)
     clean = [c for _, c in data["clean"]]
     clean_le = [c for _, c in data["clean_last_epoch"]]
-    return {**run, "final_success": float(succ[-1]) if len(succ) else None, "success_at": at, "auc": auc,
+    rounds = [r for r in _metrics(Path(run["run_dir"])) if r.get("kind") == "reward"]
+    trains = [r for r in _metrics(Path(run["run_dir"])) if r.get("kind") == "train"]
+    return {**{k: v for k, v in run.items() if k != "args"},
+            "final_success": float(succ[-1]) if len(succ) else None, "success_at": at, "auc": auc,
             "clean_ratio": _mean(clean), "clean_ratio_last": float(clean[-1]) if clean else None,
             # the same, counting only each round's last epoch (the selection after its warm-up)
-            "clean_ratio_last_epoch": _mean(clean_le)}
+            "clean_ratio_last_epoch": _mean(clean_le),
+            "labels": int(rounds[-1]["labels_total"]) if rounds else 0,
+            "env_steps": int(trains[-1]["env_steps"]) if trains else (int(steps[-1]) if len(steps) else 0),
+            "reward_true_pair_acc_last": rounds[-1].get("reward_true_pair_acc") if rounds else None,
+            "config": data["config"]}
+
+
+def _metrics(run_dir: Path) -> list[dict]:
+    p = run_dir / "metrics.jsonl"
+    return [json.loads(line) for line in p.read_text().splitlines()] if p.exists() else []
+
+
+def paired(rows: list[dict], a: str, b: str, key: str = "final_reeval") -> dict | None:
+    """Method a minus method b over the seeds both have: mean, standard error, seeds."""
+    va = {r["seed"]: r.get(key) for r in rows if r["method"] == a}
+    vb = {r["seed"]: r.get(key) for r in rows if r["method"] == b}
+    seeds = sorted(s for s in va if s in vb and va[s] is not None and vb[s] is not None)
+    if not seeds:
+        return None
+    d = np.array([va[s] - vb[s] for s in seeds])
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else None
+    return {"mean": float(d.mean()), "se": se, "seeds": seeds}
+
+
+def build_report(rows: list[dict], protocol: str, proto: dict) -> dict:
+    """Per method/eps aggregates, paired differences and the summary block for eps = 0.4."""
+    table: dict[str, dict] = {}
+    key = lambda r: (r["task"], r["eps"], r["method"])  # noqa: E731
+    for (t, e, m), group in itertools.groupby(sorted(rows, key=key), key=key):
+        g = list(group)
+        fr = [r["final_reeval"] for r in g if r.get("final_reeval") is not None]
+        fs = [r["final_success"] for r in g if r["final_success"] is not None]
+        table.setdefault(t, {}).setdefault(f"{e:g}", {})[m] = {
+            "seeds": [r["seed"] for r in g], "final_reeval": fr, "final_reeval_mean": _mean(fr),
+            "final_reeval_std": float(np.std(fr)) if fr else None,
+            "final_success": fs, "final_success_mean": _mean(fs),
+            "auc_mean": _mean(r["auc"] for r in g),
+            **{f"{k}_mean": _mean(r[k] for r in g)
+               for k in ("clean_ratio", "clean_ratio_last", "clean_ratio_last_epoch", "reward_true_pair_acc_last")},
+            "labels": _mean(r["labels"] for r in g), "env_steps": _mean(r["env_steps"] for r in g),
+            "wall_s_mean": _mean(r.get("wall_s") for r in g)}
+    comparisons = {}
+    for t, e in {(r["task"], r["eps"]) for r in rows}:
+        sub = [r for r in rows if r["task"] == t and r["eps"] == e]
+        comparisons[f"{t}/eps{e:g}"] = {f"{a}_minus_{b}": paired(sub, a, b)
+                                        for a, b in (("trend", "pebble"), ("trend", "bc"), ("trend", "oracle"),
+                                                     ("pebble", "bc"), ("oracle", "bc"))}
+    task0 = proto["tasks"][0]
+    per_m = table.get(task0, {}).get("0.4", {})
+    comp = comparisons.get(f"{task0}/eps0.4", {})
+    success = {m: per_m.get(m, {}).get("final_reeval_mean") for m in ("oracle", "trend", "pebble", "bc", "rime")}
+    oracle, trend = success["oracle"], success["trend"]
+    summary = {"task": task0, "eps": 0.4, "success": success,
+               "trend_minus_pebble": comp.get("trend_minus_pebble"), "trend_minus_bc": comp.get("trend_minus_bc"),
+               "trend_over_oracle": trend / oracle if trend is not None and oracle else None,
+               "clean_ratio_trend": per_m.get("trend", {}).get("clean_ratio_mean"),
+               "steps": proto["steps"], "labels": per_m.get("trend", {}).get("labels"),
+               "oracle_budget": oracle_budget(rows, task0)}
+    return {"bench": "learn", "protocol": protocol, "final_episodes": proto["final_episodes"], "summary": summary,
+            "table": table, "paired": comparisons, "runs": rows}
+
+
+def oracle_budget(rows: list[dict], task: str, goal: float = 0.9) -> dict | None:
+    """The smallest checkpoint budget at which the oracle's mean re-evaluated success reaches ``goal``."""
+    curves = [dict(map(tuple, r["reeval_curve"])) for r in rows
+              if r["method"] == "oracle" and r["task"] == task and r.get("reeval_curve")]
+    if not curves:
+        return None
+    common = sorted(set.intersection(*[set(c) for c in curves]))
+    mean = {s: float(np.mean([c[s] for c in curves])) for s in common}
+    reached = [s for s in common if mean[s] >= goal]
+    return {"goal": goal, "seeds": len(curves), "mean_by_steps": {str(s): mean[s] for s in common},
+            "steps": reached[0] if reached else None}
+
+
+def _pct(v: float | None, digits: int = 0) -> str:
+    return "—" if v is None else f"{100 * v:.{digits}f}%"
+
+
+def markdown_table(report: dict) -> str:
+    """The README's learning table, generated from the report."""
+    eps_n = report["final_episodes"]
+    lines = [f"| method | ε | seeds | final success, re-evaluated on {eps_n} episodes (mean ± std) | per seed | AUC "
+             "| clean labels (mean of rounds; last round) | labels | env steps | wall time per run |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    names = {"trend": "**TREND**", "pebble": "PEBBLE + demo", "bc": "BC only (no online RL)", "rime": "RIME + demo",
+             "oracle": "oracle: SAC + BC on the true reward", "self": "self-teaching + demo",
+             "trend-nodemo": "TREND without demos"}
+    for per_eps in report["table"].values():
+        for e, per_m in sorted(per_eps.items(), reverse=True):
+            for m in sorted(per_m, key=lambda x: list(names).index(x) if x in names else 99):
+                v = per_m[m]
+                per_seed = " / ".join(f"{100 * x:.0f}" for x in v["final_reeval"])
+                spread = f"{_pct(v['final_reeval_mean'])} ± {_pct(v['final_reeval_std'])[:-1]}" \
+                    if v["final_reeval_mean"] is not None else "—"
+                clean = "—" if v["clean_ratio_mean"] is None else \
+                    f"{_pct(v['clean_ratio_mean'])}; {_pct(v['clean_ratio_last_mean'])}"
+                wall = "—" if v["wall_s_mean"] is None else f"{v['wall_s_mean'] / 60:.0f} min"
+                lines.append(f"| {names.get(m, m)} | {e} | {len(v['seeds'])} | {spread} | {per_seed}% | "
+                             f"{_pct(v['auc_mean'])} | {clean} | {v['labels']:.0f} | {v['env_steps']:.0f} | {wall} |")
+    return "\n".join(lines)
+
+
+README_MARK = ("<!-- learn-table:start -->", "<!-- learn-table:end -->")
+
+
+def write_readme_table(readme: Path, table: str) -> None:
+    """Replace the generated block between the markers in the README."""
+    text = readme.read_text()
+    pat = re.compile(re.escape(README_MARK[0]) + ".*?" + re.escape(README_MARK[1]), re.S)
+    if not pat.search(text):
+        raise SystemExit(f"{readme} has no {README_MARK[0]} ... {README_MARK[1]} block")
+    readme.write_text(pat.sub(lambda _m: f"{README_MARK[0]}\n{table}\n{README_MARK[1]}", text))
 
 
 def main() -> None:
@@ -131,82 +290,76 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="the 'quick' protocol (a smoke-sized grid)")
     p.add_argument("--methods", nargs="+", choices=list(METHODS))
     p.add_argument("--seeds", nargs="+", type=int)
+    p.add_argument("--eps", nargs="+", type=float)
     p.add_argument("--steps", type=int)
     p.add_argument("--parallel", type=int)
-    p.add_argument("--out", default=None)
+    p.add_argument("--out", default=None, help="run folders go here (default runs/learn_<protocol>)")
+    p.add_argument("--json", default=None, help="the report (default bench/results/learn_<protocol>.json; "
+                                                 "quick: <out>/learn.json)")
     p.add_argument("--final-episodes", type=int,
                    help="re-evaluate each run's final policy on this many fresh episodes (0: off)")
+    p.add_argument("--checkpoint-curve", action="store_true",
+                   help="also re-evaluate every kept checkpoint (the oracle's budget calibration)")
+    p.add_argument("--report-only", action="store_true", help="run nothing: report the finished runs in --out")
+    p.add_argument("--readme", default=None, help="write the generated table into this README's marked block")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="extra config override for every run (after the protocol's own)")
     args = p.parse_args()
-    proto = dict(PROTOCOLS["quick" if args.quick else args.protocol])
-    for k in ("methods", "seeds", "steps", "parallel", "final_episodes"):
+    protocol = "quick" if args.quick else args.protocol
+    proto = dict(PROTOCOLS[protocol])
+    for k in ("methods", "seeds", "eps", "steps", "parallel", "final_episodes"):
         if getattr(args, k) is not None:
             proto[k] = getattr(args, k)
     if proto["final_episodes"] < 0:
         p.error(f"--final-episodes must be 0 or more (got {proto['final_episodes']})")
     proto["set"] = [*proto["set"], *args.set]
-    out = Path(args.out or ROOT / "runs" / f"learn_{'quick' if args.quick else args.protocol}")
+    out = Path(args.out or ROOT / "runs" / f"learn_{protocol}")
     out.mkdir(parents=True, exist_ok=True)
-    grid = list(itertools.product(proto["methods"], proto["tasks"], proto["eps"], proto["seeds"]))
     t0 = time.time()
-    with ThreadPoolExecutor(proto["parallel"]) as pool:
-        runs = list(pool.map(lambda g: run_one(out, proto["config"], *g, proto["steps"], proto["set"],
-                                               proto["final_episodes"]), grid))
+    if args.report_only:  # every finished run in the folder, whatever grid it came from
+        runs = []
+        for rec in sorted(out.glob(f"*/{RUN_RECORD}")):
+            m = re.fullmatch(r"(.+)_(.+-v\d)_eps([\d.]+)_s(\d+)", rec.parent.name)
+            if m and m.group(1) in METHODS:
+                done = json.loads(rec.read_text())
+                runs.append({"method": m.group(1), "task": m.group(2), "eps": float(m.group(3)),
+                             "seed": int(m.group(4)), "run_dir": str(rec.parent), **done})
+    else:
+        grid = list(itertools.product(proto["methods"], proto["tasks"], proto["eps"], proto["seeds"]))
+        with ThreadPoolExecutor(proto["parallel"]) as pool:
+            runs = list(pool.map(lambda g: run_one(out, proto["config"], *g, proto["steps"], proto["set"],
+                                                   proto["final_episodes"],
+                                                   args.checkpoint_curve or g[0] == "oracle"), grid))
     failed = [r for r in runs if r["rc"] != 0]
     if failed:
         print(f"{len(failed)} runs failed: see {out}/*.log", file=sys.stderr)
     budgets = [proto["steps"] // 4, proto["steps"] // 2, proto["steps"]]
     rows = [summarise(r, budgets) for r in runs if r["rc"] == 0]
-    table: dict[str, dict] = {}
-    for (m, t, e), group in itertools.groupby(sorted(rows, key=lambda r: (r["method"], r["task"], r["eps"])),
-                                              key=lambda r: (r["method"], r["task"], r["eps"])):
-        g = list(group)
-        fs = [r["final_success"] for r in g if r["final_success"] is not None]
-        fr = [r["final_reeval"] for r in g if r["final_reeval"] is not None]
-        table.setdefault(t, {}).setdefault(f"{e:g}", {})[m] = {
-            "seeds": [r["seed"] for r in g], "final_success": fs, "final_success_mean": _mean(fs),
-            "final_success_std": float(np.std(fs)) if fs else None,
-            # the final policy on final_episodes fresh episodes (None where off)
-            "final_reeval": fr, "final_reeval_mean": _mean(fr), "final_reeval_std": float(np.std(fr)) if fr else None,
-            "auc_mean": _mean(r["auc"] for r in g),
-            "success_at_mean": {b: _mean(r["success_at"][b] for r in g) for b in map(str, budgets)},
-            **{f"{k}_mean": _mean(r[k] for r in g)
-               for k in ("clean_ratio", "clean_ratio_last", "clean_ratio_last_epoch")}}
-    print(f"\n{'task':16s} {'eps':4s} {'method':13s} {'final success':>16s} {'re-evaluated':>14s} {'AUC':>6s} "
-          f"{'clean':>6s}")
-    for t, per_eps in table.items():
-        for e, per_m in per_eps.items():
-            for m, v in per_m.items():
-                fs = f"{100 * v['final_success_mean']:.0f}% ± {100 * v['final_success_std']:.0f}" \
-                    if v["final_success_mean"] is not None else "-"
-                cr = f"{100 * v['clean_ratio_mean']:.0f}%" if v["clean_ratio_mean"] is not None else "-"
-                rv = f"{100 * v['final_reeval_mean']:.0f}% ± {100 * v['final_reeval_std']:.0f}" \
-                    if v["final_reeval_mean"] is not None else "-"
-                print(f"{t:16s} {e:4s} {m:13s} {fs:>16s} {rv:>14s} {100 * v['auc_mean']:5.0f}% {cr:>6s}")
+    report = build_report(rows, protocol, proto)
+    table = markdown_table(report)
+    print(table)
+    json_path = Path(args.json) if args.json else (out / "learn.json" if protocol == "quick" else
+                                                    ROOT / "bench" / "results" / f"learn_{protocol}.json")
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(report, indent=1))
+    if args.readme:
+        write_readme_table(Path(args.readme), table)
     from services.plot import plot_runs
 
     for t in proto["tasks"]:
         for e in proto["eps"]:
             dirs = [Path(r["run_dir"]) for r in rows if r["task"] == t and r["eps"] == e]
             if dirs:
-                plot_runs(dirs, out / f"{t}_eps{e:g}.png", group_by="run")
-    emit({"bench": "learn", "protocol": "quick" if args.quick else args.protocol, "steps": proto["steps"],
-          "wall_s": time.time() - t0, "failed_runs": len(failed),
-          "ratio_trend_vs_pebble": trend_vs_pebble(table, "final_success_mean"),
-          "ratio_trend_vs_pebble_reeval": trend_vs_pebble(table, "final_reeval_mean"),
-          "final_episodes": proto["final_episodes"], "table": table})
+                plot_runs(dirs, json_path.with_name(f"{json_path.stem}_{t}_eps{e:g}.png"), group_by="run")
+    emit({"bench": "learn", "protocol": protocol, "steps": proto["steps"], "wall_s": time.time() - t0,
+          "failed_runs": len(failed), "json": str(json_path), "summary": report["summary"],
+          "ratio_trend_vs_pebble_reeval": ratio(report["summary"]["success"], "trend", "pebble"),
+          "ratio_trend_vs_bc_reeval": ratio(report["summary"]["success"], "trend", "bc")})
 
 
-def trend_vs_pebble(table: dict, key: str) -> dict[str, float | None]:
-    """The ratio against the baseline of the same run: TREND's figure over PEBBLE+demo's, per task and eps."""
-    out = {}
-    for t, per_eps in table.items():
-        for e, m in per_eps.items():
-            if "trend" in m and "pebble" in m:
-                num, den = m["trend"][key], m["pebble"][key]
-                out[f"{t}/eps{e}"] = num / den if num is not None and den else None
-    return out
+def ratio(success: dict, a: str, b: str) -> float | None:
+    """The ratio against the baseline of the same report: method a's success over method b's."""
+    return success[a] / success[b] if success.get(a) is not None and success.get(b) else None
 
 
 if __name__ == "__main__":
