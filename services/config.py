@@ -79,6 +79,10 @@ class VlmConfig(_Section):
     breaker_failures: int = Field(5, ge=1)
     breaker_cooldown_s: float = Field(60.0, gt=0)
     retry_failed_after_s: float = Field(120.0, gt=0)
+    # Answers paid for per query (each a full describe + answer when two-stage): then it is given up for
+    # good ("exhausted", counted), never turned into a label. A circuit-open refusal is not an attempt.
+    max_attempts_per_query: int = Field(3, ge=1, le=100)
+    human_fallback: bool = False  # also serve the labelling page (labeller.human.*) with the exhausted queries
     prompt: Literal["two_stage", "single_stage"] = "two_stage"
     prompt_version: str = Field("v1", pattern=r"^[A-Za-z0-9_.-]+$")  # services/labeller/prompts/<version>/
     frames: list[int] = Field(default_factory=lambda: [-1])  # step indices shown; -1 = last (RL-VLM-F)
@@ -105,6 +109,7 @@ class HumanConfig(_Section):
 class LabellerConfig(_Section):
     mode: Literal["scripted", "vlm", "human"] = "scripted"
     db: str | None = None  # SQLite file; default <run_dir>/labeller/labels.sqlite3
+    reply_limit: int = Field(5000, ge=1, le=5000)  # labels per answer of the labels queryable (learners page)
     vlm: VlmConfig = VlmConfig()
     human: HumanConfig = HumanConfig()
 

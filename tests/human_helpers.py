@@ -145,3 +145,33 @@ class ReferenceClips:
 def true_returns(query: pb.PreferenceQuery) -> tuple[float, float]:
     return (float(np.frombuffer(query.seg0.rewards.data, "<f4").sum()),
             float(np.frombuffer(query.seg1.rewards.data, "<f4").sum()))
+
+
+class LabellerProcess:
+    """A labeller of any mode as its own process (run "h", Button-Press), listening for a FakeLearner."""
+
+    def __init__(self, run_dir: Path, env: dict[str, str]):
+        self.run_dir = run_dir
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.env = dict(os.environ, MUJOCO_GL="egl", TREND_RUN="h", TREND_BUS__LISTEN=json.dumps([self.endpoint]),
+                        **env)
+        self.proc = None
+
+    def start(self) -> None:
+        log = open(self.run_dir / "labeller.log", "ab")  # noqa: SIM115 (kept open for the child)
+        self.proc = subprocess.Popen([sys.executable, "-m", "services.cli", "labeller", "--run-dir", str(self.run_dir)],
+                                     env=self.env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+
+    def status(self) -> dict:
+        try:
+            return json.loads((self.run_dir / "labeller" / "status.json").read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return {}
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()

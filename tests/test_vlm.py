@@ -95,12 +95,17 @@ def test_garbage_is_a_counted_parse_failure_with_the_raw_answer_kept(tmp_path, f
 
 @pytest.mark.parametrize("backend", BOTH)
 def test_429_then_success_is_retried(tmp_path, fake, backend):
-    client, counters, _ = _client(tmp_path, backend, fake.base_url)
+    client, counters, log_db = _client(tmp_path, backend, fake.base_url)
     fake.plan.extend([("status", 429), ("status", 503), ("text", "0")])
     assert client.ask(2, *_images()).answer == 0
     c = counters.snapshot()
     assert c["vlm:rate_limited"] == 1 and c["vlm:server"] == 1 and c["vlm:requests_ok"] == 1
     assert len(fake.requests) == 3
+    # each failed attempt keeps its HTTP status and the SDK's own message in the audit log
+    rows = log_db._db.execute("SELECT outcome, error, status, message FROM vlm_requests WHERE query_id=2 "
+                              "ORDER BY id").fetchall()
+    assert [r[:3] for r in rows] == [("error", "rate_limited", 429), ("error", "server", 503), ("ok", None, 200)]
+    assert all(str(r[2]) in r[3] for r in rows[:2]), rows
 
 
 @pytest.mark.parametrize("backend", BOTH)

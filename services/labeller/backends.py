@@ -62,6 +62,7 @@ class VlmBackend:
         self.source = f"vlm:{vc.model}"
         self.max_concurrency = vc.max_concurrency
         self.retry_failed_after_s = vc.retry_failed_after_s
+        self.max_attempts = vc.max_attempts_per_query
 
     def prepare(self, query_id: int, seg0: Segment, seg1: Segment) -> tuple[int, bytes, bytes]:
         return query_id, self.images.image(seg0), self.images.image(seg1)

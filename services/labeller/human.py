@@ -325,15 +325,16 @@ class HumanBackend:
     asynchronous = False
     external = True
 
-    def __init__(self, cfg, db_dir: Path):
+    def __init__(self, cfg, db_dir: Path, offer: tuple[str, ...] = ("pending",)):
         self.cfg = cfg
+        self.offer = offer
         self.server = None
 
     def start(self, store, drops) -> None:
         import uvicorn
 
         hc = self.cfg.labeller.human
-        self.app = build_app(store, self.cfg)
+        self.app = build_app(store, self.cfg, self.offer)
         config = uvicorn.Config(self.app, host=hc.host, port=hc.port, log_level="warning", access_log=False)
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, name="http", daemon=True)

@@ -20,7 +20,7 @@ from services.config import ServiceConfig
 from services.labeller.backends import ScriptedBackend, VlmBackend
 from services.labeller.store import LabelStore, StoredLabel
 
-MAX_REPLY_LABELS = 5000  # per get; a learner asks again with the last seq it saw
+MAX_REPLY_LABELS = 5000  # per get (labeller.reply_limit, at most this); a learner asks again from the last seq
 
 
 def make_backend(cfg: ServiceConfig, db_dir: Path, counters: DropCounter):
@@ -45,6 +45,11 @@ class LabellerService:
         self.store = LabelStore(db)
         self.drops = DropCounter()  # dropped messages and backend outcomes, by reason
         self.backend = make_backend(cfg, db.parent, self.drops)
+        self.fallback = None  # the labelling page for queries the VLM gave up on
+        if cfg.labeller.mode == "vlm" and cfg.labeller.vlm.human_fallback:
+            from services.labeller.human import HumanBackend
+
+            self.fallback = HumanBackend(cfg, db.parent, offer=("exhausted",))
         self.stop_requested = False
         self.answered = 0
         self.inflight: set[int] = set()
@@ -78,6 +83,8 @@ class LabellerService:
         try:
             if hasattr(self.backend, "start"):
                 self.backend.start(self.store, self.drops)
+            if self.fallback is not None:
+                self.fallback.start(self.store, self.drops)
             if not getattr(self.backend, "external", False):
                 for qid in self.store.pending_queries():  # stored before a crash, never answered
                     self._answer(qid)
@@ -100,6 +107,8 @@ class LabellerService:
             self.session.close()
             if hasattr(self.backend, "close"):
                 self.backend.close()
+            if self.fallback is not None:
+                self.fallback.close()
             self.store.close()
 
     def _on_query(self, payload: bytes) -> None:
@@ -129,9 +138,10 @@ class LabellerService:
             return
         try:
             job = self.backend.prepare(qid, seg0, seg1)  # rendering stays on this thread (GL context)
-        except ValueError as e:
+        except ValueError as e:  # it would fail the same way every time: given up at once
             self.drops.add("labeller:unrenderable")
-            self.store.mark_failed(qid, str(e))
+            self.store.mark_failed(qid, f"unrenderable: {e}", max_attempts=1)
+            self.drops.add("labeller:exhausted")
             return
         self.inflight.add(qid)
         fut = self.pool.submit(self.backend.run, job)
@@ -150,15 +160,18 @@ class LabellerService:
                 continue
             try:
                 ans = fut.result()
-            except VlmError as e:  # never turned into a label: failed, counted, retried later
-                self.store.mark_failed(qid, e.kind)
-                self.drops.add(f"labeller:failed:{e.kind}")
+            except VlmError as e:  # never a label: failed, counted, retried (a bounded number of times)
+                self._failed(qid, e.kind, str(e), attempt=e.kind != "circuit_open")
                 continue
             except Exception as e:  # noqa: BLE001 (a backend bug must not kill the labeller)
-                self.store.mark_failed(qid, type(e).__name__)
-                self.drops.add(f"labeller:failed:{type(e).__name__}")
+                self._failed(qid, type(e).__name__, f"{type(e).__name__}: {e}")
                 continue
             self._finish(qid, ans)
+
+    def _failed(self, qid: int, kind: str, message: str, attempt: bool = True) -> None:
+        self.drops.add(f"labeller:failed:{kind}")
+        if self.store.mark_failed(qid, message, getattr(self.backend, "max_attempts", None), attempt):
+            self.drops.add("labeller:exhausted")  # offered to annotators when labeller.vlm.human_fallback is on
 
     def _retry_failed(self) -> None:
         every = getattr(self.backend, "retry_failed_after_s", None)
@@ -204,11 +217,13 @@ class LabellerService:
                 return
             try:
                 since = int(query.parameters.get("since") or 0)
+                limit = int(query.parameters.get("limit") or self.cfg.labeller.reply_limit)
             except ValueError:
-                query.reply_err(b"since must be an integer")
+                query.reply_err(b"since and limit must be integers")
                 query.drop()
                 continue
-            for s in self.store.labels_since(since, MAX_REPLY_LABELS):
+            limit = max(1, min(limit, self.cfg.labeller.reply_limit, MAX_REPLY_LABELS))
+            for s in self.store.labels_since(since, limit):
                 rec = pb.LabelRecord(label=self._label_msg(s))
                 payload = self.store.query_payload(s.query_id)
                 if payload is not None:

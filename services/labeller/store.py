@@ -24,8 +24,9 @@ CREATE TABLE IF NOT EXISTS queries (
     round     INTEGER NOT NULL,
     payload   BLOB NOT NULL,              -- the PreferenceQuery message as received
     created   REAL NOT NULL,
-    status    TEXT NOT NULL DEFAULT 'pending',  -- pending | labelled | failed
-    error     TEXT                              -- why the last attempt failed
+    status    TEXT NOT NULL DEFAULT 'pending',  -- pending | labelled | failed (retried) | exhausted (given up)
+    error     TEXT,                             -- why the last attempt failed
+    attempts  INTEGER NOT NULL DEFAULT 0        -- failed attempts so far
 );
 CREATE TABLE IF NOT EXISTS labels (
     seq       INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -90,6 +91,8 @@ class LabelStore:
         cols = {r[1] for r in self._db.execute("PRAGMA table_info(queries)")}
         if "error" not in cols:  # a store written by an older version
             self._db.execute("ALTER TABLE queries ADD COLUMN error TEXT")
+        if "attempts" not in cols:
+            self._db.execute("ALTER TABLE queries ADD COLUMN attempts INTEGER NOT NULL DEFAULT 0")
         if "published" not in {r[1] for r in self._db.execute("PRAGMA table_info(labels)")}:
             self._db.execute("ALTER TABLE labels ADD COLUMN published INTEGER NOT NULL DEFAULT 0")
         for table in ("leases", "annotations"):
@@ -174,10 +177,26 @@ class LabelStore:
                 raise
         return StoredLabel(*row)
 
-    def mark_failed(self, qid: int, error: str = "") -> None:
+    def mark_failed(self, qid: int, error: str = "", max_attempts: int | None = None, attempt: bool = True) -> bool:
+        """Record a failed attempt; True when it was the last one allowed (the query is then exhausted:
+        never retried, never labelled by this backend). ``attempt=False``: nothing was tried (circuit open)."""
         with self._lock:
-            self._db.execute("UPDATE queries SET status='failed', error=? WHERE id=? AND status='pending'",
-                             (error, qid))
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                row = self._db.execute("SELECT attempts FROM queries WHERE id=? AND status='pending'",
+                                       (qid,)).fetchone()
+                if row is None:
+                    self._db.execute("COMMIT")
+                    return False
+                n = row[0] + int(attempt)
+                gave_up = max_attempts is not None and n >= max_attempts
+                self._db.execute("UPDATE queries SET status=?, error=?, attempts=? WHERE id=?",
+                                 ("exhausted" if gave_up else "failed", error[:1000], n, qid))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        return gave_up
 
     def mark_pending(self, qid: int) -> None:
         with self._lock:
@@ -228,4 +247,4 @@ class LabelStore:
             q = dict(self._db.execute("SELECT status, COUNT(*) FROM queries GROUP BY status").fetchall())
             n = self._db.execute("SELECT COUNT(*) FROM labels").fetchone()[0]
         return {"queries_pending": q.get("pending", 0), "queries_labelled": q.get("labelled", 0),
-                "queries_failed": q.get("failed", 0), "labels": n}
+                "queries_failed": q.get("failed", 0), "queries_exhausted": q.get("exhausted", 0), "labels": n}

@@ -34,11 +34,19 @@ _ANSWER = re.compile(r"^\s*(-1|0|1)\s*$")
 
 class VlmError(Exception):
     """A request that did not produce an answer. ``kind``: rate_limited | server | timeout | client |
-    circuit_open | parse."""
+    circuit_open | parse; ``detail``: what went wrong, in the exception's own words (for the audit log)."""
 
     def __init__(self, kind: str, detail: str = "", status: int | None = None):
         super().__init__(f"{kind}: {detail}")
-        self.kind, self.status = kind, status
+        self.kind, self.detail, self.status = kind, detail, status
+
+
+_KEY_IN_URL = re.compile(r"(key=)[^&\s'\"]+", re.IGNORECASE)
+
+
+def describe(exc: Exception) -> str:
+    """The exception's type and message, bounded, with any ``key=`` URL parameter blanked."""
+    return _KEY_IN_URL.sub(r"\1***", f"{type(exc).__name__}: {exc}")[:500]
 
 
 def parse_answer(text: str) -> int:
@@ -78,17 +86,18 @@ def classify(exc: Exception) -> VlmError:
         status = getattr(exc, "status_code", None)
     name = type(exc).__name__.lower()
     text = str(exc).lower()
+    detail = describe(exc)
     if isinstance(status, int):
         if status == 429:
-            return VlmError("rate_limited", type(exc).__name__, status)
+            return VlmError("rate_limited", detail, status)
         if status >= 500:
-            return VlmError("server", type(exc).__name__, status)
-        return VlmError("client", type(exc).__name__, status)
+            return VlmError("server", detail, status)
+        return VlmError("client", detail, status)
     if "timeout" in name or "timed out" in text or "deadline" in name or isinstance(exc, TimeoutError):
-        return VlmError("timeout", type(exc).__name__)
+        return VlmError("timeout", detail)
     if "connect" in name or "connection" in text:
-        return VlmError("server", f"connection: {type(exc).__name__}")
-    return VlmError("client", type(exc).__name__)
+        return VlmError("server", detail)
+    return VlmError("client", detail)
 
 
 class GenaiBackend:
@@ -199,21 +208,31 @@ class VlmLog:
     CREATE TABLE IF NOT EXISTS vlm_requests (
         id INTEGER PRIMARY KEY AUTOINCREMENT, query_id INTEGER, stage TEXT, backend TEXT, model TEXT,
         prompt_version TEXT, prompt TEXT, image_sha256 TEXT, response TEXT, outcome TEXT, error TEXT,
-        status INTEGER, latency_s REAL, attempt INTEGER, created REAL);
+        status INTEGER, latency_s REAL, attempt INTEGER, created REAL, message TEXT);
     CREATE TABLE IF NOT EXISTS vlm_cache (key TEXT PRIMARY KEY, raw TEXT, answer INTEGER, created REAL);
     """
+    # outcome: ok | error (the request failed: error = kind, status = HTTP status, message = why) |
+    # unparsable (answered, but not 0 / 1 / -1: message = the parser's reason)
 
     def __init__(self, path: Path):
         self._lock = threading.Lock()
         self._db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.executescript(self.SCHEMA)
+        if "message" not in {r[1] for r in self._db.execute("PRAGMA table_info(vlm_requests)")}:
+            self._db.execute("ALTER TABLE vlm_requests ADD COLUMN message TEXT")  # a log from an older version
 
-    def record(self, **row) -> None:
+    def record(self, **row) -> int:
         cols = ",".join(row)
         with self._lock:
-            self._db.execute(f"INSERT INTO vlm_requests({cols}) VALUES ({','.join('?' * len(row))})",
-                             tuple(row.values()))
+            cur = self._db.execute(f"INSERT INTO vlm_requests({cols}) VALUES ({','.join('?' * len(row))})",
+                                   tuple(row.values()))
+            return cur.lastrowid
+
+    def mark_unparsable(self, row_id: int, message: str) -> None:
+        with self._lock:
+            self._db.execute("UPDATE vlm_requests SET outcome='unparsable', error='parse', message=? WHERE id=?",
+                             (message, row_id))
 
     def cached(self, key: str) -> tuple[str, int] | None:
         with self._lock:
@@ -247,7 +266,8 @@ class VlmClient:
         self.limiter = RateLimiter(cfg.requests_per_minute)
         self.rng = random.Random(0)
 
-    def _call(self, qid: int, stage: str, parts: list[str | bytes], images_sha: str) -> str:
+    def _call(self, qid: int, stage: str, parts: list[str | bytes], images_sha: str) -> tuple[str, int]:
+        """The answer's text and its audit-log row."""
         cfg = self.cfg
         prompt_text = "\n".join(p for p in parts if isinstance(p, str))
         for attempt in range(cfg.max_retries + 1):
@@ -265,7 +285,8 @@ class VlmClient:
                 self.log_db.record(query_id=qid, stage=stage, backend=self.backend.name, model=cfg.model,
                                    prompt_version=cfg.prompt_version, prompt=prompt_text, image_sha256=images_sha,
                                    response=None, outcome="error", error=err.kind, status=err.status,
-                                   latency_s=time.time() - t0, attempt=attempt, created=time.time())
+                                   message=err.detail, latency_s=time.time() - t0, attempt=attempt,
+                                   created=time.time())
                 if err.kind not in ("rate_limited", "server", "timeout") or attempt == cfg.max_retries:
                     raise err from None
                 delay = min(cfg.backoff_max_s, cfg.backoff_base_s * 2**attempt) * (0.5 + self.rng.random())
@@ -273,11 +294,11 @@ class VlmClient:
                 continue
             self.breaker.record(True)
             self.counters.add("vlm:requests_ok")
-            self.log_db.record(query_id=qid, stage=stage, backend=self.backend.name, model=cfg.model,
-                               prompt_version=cfg.prompt_version, prompt=prompt_text, image_sha256=images_sha,
-                               response=text, outcome="ok", error=None, status=200, latency_s=time.time() - t0,
-                               attempt=attempt, created=time.time())
-            return text
+            row = self.log_db.record(
+                query_id=qid, stage=stage, backend=self.backend.name, model=cfg.model,
+                prompt_version=cfg.prompt_version, prompt=prompt_text, image_sha256=images_sha, response=text,
+                outcome="ok", error=None, status=200, latency_s=time.time() - t0, attempt=attempt, created=time.time())
+            return text, row
         raise VlmError("server", "retries exhausted")
 
     def ask(self, qid: int, img0: bytes, img1: bytes) -> VlmResult:
@@ -292,16 +313,17 @@ class VlmClient:
         p = self.prompts
         if cfg.prompt == "two_stage":
             describe = p["describe"].format(goal=self.goal)
-            description = self._call(qid, "describe", [describe, "Picture 1:", img0, "Picture 2:", img1], images_sha)
-            raw = self._call(qid, "answer", [describe, "Picture 1:", img0, "Picture 2:", img1, description,
+            description, _ = self._call(qid, "describe", [describe, "Picture 1:", img0, "Picture 2:", img1], images_sha)
+            raw, row = self._call(qid, "answer", [describe, "Picture 1:", img0, "Picture 2:", img1, description,
                                               p["answer"].format(goal=self.goal)], images_sha)
         else:
-            raw = self._call(qid, "answer", [p["single"].format(goal=self.goal), "Picture 1:", img0, "Picture 2:",
+            raw, row = self._call(qid, "answer", [p["single"].format(goal=self.goal), "Picture 1:", img0, "Picture 2:",
                                               img1], images_sha)
         try:
             answer = parse_answer(raw)
-        except VlmError:
+        except VlmError as e:
             self.counters.add("vlm:parse")
+            self.log_db.mark_unparsable(row, e.detail)
             raise
         self.log_db.store(key, raw, answer)
         return VlmResult(answer, raw, False)
