@@ -11,8 +11,10 @@ from pathlib import Path
 
 import pytest
 
+from services.bus import trend_pb2 as pb
 from services.launcher import Launcher
 from tests.fake_gemini import FakeGemini
+from tests.human_helpers import true_returns
 from tests.svc_helpers import status, write_config
 
 pytestmark = pytest.mark.slow
@@ -64,6 +66,19 @@ def test_same_labeller_in_scripted_or_vlm_mode_labels_learner_queries(tmp_path, 
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "vlm_accuracy.py"),
                         str(la.run_dir / "labeller" / "labels.sqlite3")], capture_output=True, text=True, cwd=ROOT)
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert out["labels_checked"] == stored and 0.0 <= out["accuracy"] <= 1.0
+    # the accuracy recomputed here from the stored queries' true returns
+    with sqlite3.connect(la.run_dir / "labeller" / "labels.sqlite3") as c:
+        rows = c.execute("SELECT l.choice, q.payload FROM labels l JOIN queries q ON q.id = l.query_id").fetchall()
+    decided = correct = 0
+    for choice, payload in rows:
+        q = pb.PreferenceQuery()
+        q.ParseFromString(payload)
+        r0, r1 = true_returns(q)
+        if r0 != r1 and choice != pb.PreferenceLabel.NO_PREFERENCE:
+            decided += 1
+            correct += int((choice == pb.PreferenceLabel.SECOND) == (r1 > r0))
+    assert out["labels_checked"] == stored and decided > 0 and out["accuracy"] == pytest.approx(correct / decided)
     if mode == "scripted":
         assert 0.4 < out["accuracy"] < 0.8  # eps = 0.4 flips (and ties never flip)
+    else:  # the fake always answered "1": every label prefers sigma_1
+        assert {choice for choice, _ in rows} == {pb.PreferenceLabel.SECOND}
