@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 import signal
+import sqlite3
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -27,8 +29,22 @@ def launcher_factory(tmp_path):
     yield make
     for la in made:
         la.stop(timeout=10)
-        for c in la.children:
-            assert c.proc.poll() is not None, f"{c.name} left running"
+        for c in la.children:  # the test's own kill -9 victims are taken out of la.children
+            assert c.proc.returncode != -signal.SIGKILL, f"{c.name} did not stop on SIGTERM; it was killed"
+            assert not _group_alive(c.proc.pid), f"a process of {c.name}'s group is still running"
+
+
+def _group_alive(pgid: int) -> list[int]:
+    """Live (not zombie) processes in a process group: what a child may have left behind."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            alive.append(int(stat.parent.name))
+    return alive
 
 
 def test_trend_up_runs_actors_learner_labeller_and_eval_to_completion(launcher_factory):
@@ -53,9 +69,10 @@ def test_trend_up_runs_actors_learner_labeller_and_eval_to_completion(launcher_f
     assert len(metrics(la.run_dir, "eval")) >= 2
     # updates kept the configured ratio of 1 per env step beyond the seed steps
     assert st["updates"] == st["env_steps"] - 100
-    # every process exited, the learner with a final checkpoint
-    assert all(c.proc.poll() is not None for c in la.children)
-    assert (la.run_dir / "checkpoints").glob("ckpt_*.pt")
+    # every process exited cleanly, the learner with a final checkpoint at the last env step
+    assert {c.name: c.proc.returncode for c in la.children} == {c.name: 0 for c in la.children}
+    ckpts = sorted((la.run_dir / "checkpoints").glob("ckpt_*.pt"))
+    assert ckpts and ckpts[-1].name == f"ckpt_{st['env_steps']:09d}.pt", ckpts
     for name in ("learner", "labeller", "actor-0", "actor-1", "eval-0"):
         assert (la.run_dir / "logs" / f"{name}.log").exists()
 
@@ -76,13 +93,18 @@ def test_learner_killed_and_restarted_resumes_and_holds_every_stored_label(launc
     la.children.remove(learner)
     la.start_learner()
     wait_for(lambda: metrics(la.run_dir, "resume"), 60, "the learner to resume")
+    wait_for(lambda: metrics(la.run_dir, "recovered"), 60, "the labels stored since the checkpoint")
     wait_for(lambda: la.child("learner").proc.poll() is not None, 120, "the run to finish")
     assert la.child("learner").proc.returncode == 0
     st = status(la.run_dir)
     assert st["done"] and st["env_steps"] >= 1600
-    resume = metrics(la.run_dir, "resume")[-1]
-    assert resume["recovered_labels"] > 0  # labels stored after the checkpoint came back from the labeller
-    assert resume["labels"] == before  # right after the restart the learner holds every stored label
+    rec = metrics(la.run_dir, "recovered")[-1]
+    assert rec["recovered_labels"] > 0  # labels stored after the checkpoint came back from the labeller
+    assert rec["label_seq"] >= before
+    # once recovered, the learner holds exactly every stored label up to its cursor
+    with sqlite3.connect(la.run_dir / "labeller" / "labels.sqlite3") as c:
+        upto = c.execute("SELECT COUNT(*) FROM labels WHERE seq <= ?", (rec["label_seq"],)).fetchone()[0]
+    assert rec["labels"] == upto
     total = stored_labels(la.run_dir)
     assert total >= before
     assert st["labels"] == total  # every label the labeller stored is in the learner's dataset
@@ -114,6 +136,7 @@ def test_killed_actor_is_noticed_and_late_actor_gets_latest_weights(launcher_fac
     a1 = la.child("actor-1")
     os.kill(a1.proc.pid, signal.SIGKILL)
     a1.proc.wait()
+    la.children.remove(a1)
     wait_for(lambda: any(r["id"] == "actor-1" for r in metrics(la.run_dir, "left")), 30, "the learner to notice")
     steps = status(la.run_dir)["env_steps"]
     wait_for(lambda: status(la.run_dir)["env_steps"] > steps + 100, 60, "progress with one actor")
