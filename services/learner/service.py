@@ -25,7 +25,7 @@ from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
 from services.learner.recovery import LabelFetcher, Recovery
 from trend_core.driver import load_demos
-from trend_core.envs import MetaWorldEnv
+from trend_core.envs import task_spec
 from trend_core.learner import TrendLearner, resolve_device
 from trend_core.runfolder import RunFolder, write_json_atomic
 from trend_core.sac import as_floats
@@ -35,15 +35,14 @@ class LearnerService:
     def __init__(self, cfg: ServiceConfig, run_dir: str | Path, total_steps: int | None = None):
         self.cfg = cfg
         self.keys = Keys(cfg.run)
-        self.run = RunFolder(run_dir)
+        self.run = RunFolder(run_dir, cfg)  # cfg: train.sinks
         self.total_steps = total_steps if total_steps is not None else cfg.train.total_steps
         if cfg.train.torch_threads:
             import torch
 
             torch.set_num_threads(cfg.train.torch_threads)
-        probe = MetaWorldEnv(cfg.env.task, 0, cfg.env.episode_length)
-        self.obs_dim, self.act_dim = probe.obs_dim, probe.act_dim
-        probe.close()
+        spec = task_spec(cfg.env.task)  # MetaWorldEnv checks its spaces against these sizes
+        self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
         self.learner = TrendLearner(cfg, self.obs_dim, self.act_dim, load_demos(cfg), resolve_device(cfg.train.device))
         self.drops = DropCounter()
         self.received: dict[str, int] = {}  # env steps from each actor's current incarnation
@@ -132,7 +131,9 @@ class LearnerService:
     # ---- checkpoint / resume -----------------------------------------------------------
     def state_dict(self) -> dict:
         return {"learner": self.learner.state_dict(),
-                "service": {"label_seq": self.label_seq, "received": dict(self.received),
+                # an evicted label still waiting for its stored query is asked for again after a resume
+                "service": {"label_seq": min([self.label_seq] + [seq - 1 for seq, _ in self.awaiting.values()]),
+                            "received": dict(self.received),
                             "last_seq": dict(self.last_seq), "evicted": dict(self.evicted)},
                 "config": self.cfg.model_dump()}
 
