@@ -25,7 +25,7 @@ def test_toml_file_then_environment_override(tmp_path):
 
 @pytest.mark.parametrize("env,key", [
     ({"TREND_REWARD__GAMMA": "1.5"}, "reward.gamma"),
-    ({"TREND_ENV__TASK": "reach-v3"}, "env.task"),
+    ({"TREND_ENV__TASK": "reach-v2"}, "env.task"),
     ({"TREND_SAC__BATCH_SIZE": "many"}, "sac.batch_size"),
     ({"TREND_REWARD__NO_SUCH_KEY": "1"}, "reward.no_such_key"),
 ])

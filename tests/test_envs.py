@@ -31,8 +31,8 @@ def test_episode_is_500_steps_and_ends_by_truncation():
 
 
 def test_unknown_task_is_rejected_with_the_choices():
-    with pytest.raises(ValueError, match="button-press-v3"):
-        MetaWorldEnv("reach-v3", seed=0)
+    with pytest.raises(ValueError, match=r"did you mean reach-v3.*`trend tasks` lists the 50"):
+        MetaWorldEnv("reach-v2", seed=0)
 
 
 @pytest.mark.parametrize("task", TASK_NAMES)

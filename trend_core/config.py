@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tomllib
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 
 class ConfigError(ValueError):
@@ -25,11 +25,20 @@ class _Section(BaseModel):
 
 
 class EnvConfig(_Section):
-    task: Literal["button-press-v3", "drawer-open-v3", "hammer-v3"] = "button-press-v3"
+    task: str = "button-press-v3"  # any row of the task table (trend_core/tasks.py; `trend tasks`)
     render_width: int = Field(224, ge=16, le=1024)
     render_height: int = Field(224, ge=16, le=1024)
-    camera: str | None = None  # None: the task's default camera (trend_core.envs.TASKS)
+    camera: str | None = None  # None: the task's camera (trend_core/tasks.py)
     episode_length: int = Field(500, ge=2, le=500)  # Meta-World's 500; shorter only for tests
+
+    @field_validator("task")
+    @classmethod
+    def _known_task(cls, v: str) -> str:
+        from trend_core.tasks import TASKS, unknown_task_message
+
+        if v not in TASKS:
+            raise ValueError(unknown_task_message(v))
+        return v
 
 
 class DemoConfig(_Section):
@@ -170,6 +179,22 @@ class TrainConfig(_Section):
     oracle_reward: bool = False
     seed_actions: Literal["auto", "random", "policy"] = "auto"  # auto: BC policy if demos, else random
     checkpoint_keep: int = Field(2, ge=1)
+    # Metrics sinks beside metrics.jsonl and eval.csv (always written): modules of trend_core/sinks/
+    # (or dotted module paths). "wandb" needs the wandb extra.
+    sinks: list[str] = Field(default_factory=lambda: ["tensorboard"])
+    wandb_project: str = "trend"
+    # One clip of the first evaluation episode per evaluation, to the sinks that show video
+    # (TensorBoard: an animated image), rendered with the task's camera at this size (`trend train`).
+    eval_video: bool = False
+    eval_video_size: int = Field(128, ge=16, le=512)
+    eval_video_fps: int = Field(20, ge=1, le=80)
+
+    @field_validator("sinks")
+    @classmethod
+    def _known_sinks(cls, v: list[str]) -> list[str]:
+        from trend_core.sinks import check_sink_name
+
+        return [check_sink_name(n) for n in v]
 
 
 class TrendConfig(_Section):

@@ -26,8 +26,9 @@ class Demos:
     def transitions(self) -> dict[str, np.ndarray]:
         """Flattened (s, a, r, s') of every episode, for the expert buffer and BC (r: the simulator's)."""
         if not self.actions:
-            return {"obs": np.zeros((0, 39), np.float32), "act": np.zeros((0, 4), np.float32),
-                    "reward": np.zeros(0, np.float32), "next_obs": np.zeros((0, 39), np.float32),
+            spec = task_spec(self.task)
+            return {"obs": np.zeros((0, spec.obs_dim), np.float32), "act": np.zeros((0, spec.act_dim), np.float32),
+                    "reward": np.zeros(0, np.float32), "next_obs": np.zeros((0, spec.obs_dim), np.float32),
                     "terminal": np.zeros(0, bool)}
         return {
             "obs": np.concatenate([o[:-1] for o in self.obs]).astype(np.float32),

@@ -15,9 +15,9 @@ import torch
 
 from trend_core.config import TrendConfig
 from trend_core.demos import Demos, collect_demos
-from trend_core.envs import MetaWorldEnv
+from trend_core.envs import FrameRenderer, MetaWorldEnv, task_spec
 from trend_core.learner import TrendLearner, resolve_device
-from trend_core.runfolder import RunFolder
+from trend_core.runfolder import RunFolder, config_sections
 from trend_core.sac import as_floats
 from trend_core.segments import SegmentRecorder
 from trend_core.teacher import ScriptedTeacher
@@ -35,37 +35,77 @@ def load_demos(cfg: TrendConfig) -> Demos | None:
     return collect_demos(cfg.env.task, n, cfg.demos.seed)
 
 
-def evaluate(learner: TrendLearner, env: MetaWorldEnv, episodes: int) -> dict[str, float]:
-    """Deterministic policy; success of an episode = max of info['success'] over its steps."""
+def evaluate(learner: TrendLearner, env: MetaWorldEnv, episodes: int,
+             on_step: Callable[[int, float, bool], None] | None = None) -> dict[str, float]:
+    """Deterministic policy; success of an episode = max of info['success'] over its steps.
+    ``on_step(episode, return so far, success so far)`` is called after reset and after every step
+    (the video recorders render the env's state there)."""
     succ, rets = [], []
-    for _ in range(episodes):
+    for ep in range(episodes):
         obs, done, ok, ret = env.reset(), False, False, 0.0
+        if on_step is not None:
+            on_step(ep, ret, ok)
         while not done:
             obs, r, s, done = env.step(learner.act(obs, deterministic=True))
             ok |= s
             ret += r
+            if on_step is not None:
+                on_step(ep, ret, ok)
         succ.append(float(ok))
         rets.append(ret)
-    return {"success_rate": float(np.mean(succ)), "mean_return": float(np.mean(rets))}
+    return {"success_rate": float(np.mean(succ)), "mean_return": float(np.mean(rets)),
+            "successes": [bool(x) for x in succ], "returns": [float(r) for r in rets]}
+
+
+def load_policy(path: str | Path) -> tuple[TrendConfig, TrendLearner, dict]:
+    """A checkpoint's config and policy (from `trend train` or the learner service), on the CPU."""
+    ck = RunFolder.load_checkpoint(Path(path))
+    # Service checkpoints carry their own sections (bus, http, ...) and may carry provenance; the
+    # policy needs only the core's.
+    cfg = TrendConfig.model_validate(config_sections(ck["config"], TrendConfig))
+    spec = task_spec(cfg.env.task)
+    learner = TrendLearner(cfg, spec.obs_dim, spec.act_dim, None, torch.device("cpu"))
+    learner.sac.load_state_dict(ck["learner"]["sac"])
+    return cfg, learner, ck
 
 
 def evaluate_checkpoint(path: str | Path, episodes: int, seed: int | None = None) -> dict[str, float]:
     """Re-evaluate a checkpoint's policy (from `trend train` or the learner service) on ``episodes``
     fresh episodes. The default env seed (run seed + 2,000,003) is one neither training nor the run's
     scheduled evaluations used, so the figure is an independent estimate of the final success."""
-    ck = RunFolder.load_checkpoint(Path(path))
-    # Service checkpoints carry their own sections (bus, http, ...); the policy needs only the core's.
-    cfg = TrendConfig.model_validate({k: v for k, v in ck["config"].items() if k in TrendConfig.model_fields})
-    env_seed = cfg.train.seed + 2_000_003 if seed is None else seed
+    cfg, learner, ck = load_policy(path)
+    env_seed = eval_seed(cfg) if seed is None else seed
     env = MetaWorldEnv(cfg.env.task, env_seed, cfg.env.episode_length)
     try:
-        learner = TrendLearner(cfg, env.obs_dim, env.act_dim, None, torch.device("cpu"))
-        learner.sac.load_state_dict(ck["learner"]["sac"])
         res = evaluate(learner, env, episodes)
     finally:
         env.close()
-    return {"checkpoint": str(path), "env_steps": int(ck["learner"]["counters"]["env_steps"]),
+    return {"checkpoint": str(path), "task": cfg.env.task, "env_steps": int(ck["learner"]["counters"]["env_steps"]),
             "episodes": episodes, "env_seed": env_seed, **res}
+
+
+def eval_seed(cfg: TrendConfig) -> int:
+    return cfg.train.seed + 2_000_003
+
+
+class EvalClip:
+    """Frames of the first episode of an evaluation (``train.eval_video``), from the task's camera."""
+
+    def __init__(self, env: MetaWorldEnv, cfg: TrendConfig):
+        size = cfg.train.eval_video_size
+        self.renderer = FrameRenderer(env, size, size, cfg.env.camera)
+        self.frames: list[np.ndarray] = []
+
+    def __call__(self, episode: int, ret: float, ok: bool) -> None:
+        if episode == 0:
+            self.frames.append(self.renderer.render())
+
+    def take(self) -> np.ndarray:
+        frames, self.frames = np.stack(self.frames), []
+        return frames
+
+    def close(self) -> None:
+        self.renderer.close()
 
 
 def reward_round(learner: TrendLearner, teacher: ScriptedTeacher) -> dict[str, float]:
@@ -87,7 +127,7 @@ def reward_round(learner: TrendLearner, teacher: ScriptedTeacher) -> dict[str, f
 class Trainer:
     def __init__(self, cfg: TrendConfig, run_dir: str | Path, progress: bool = True):
         self.cfg = cfg
-        self.run = RunFolder(run_dir)
+        self.run = RunFolder(run_dir, cfg)
         self.progress = progress
         if cfg.train.torch_threads:
             torch.set_num_threads(cfg.train.torch_threads)
@@ -105,6 +145,7 @@ class Trainer:
         self.last_update: dict[str, torch.Tensor] = {}
         random_seed = t.seed_actions == "random" or (t.seed_actions == "auto" and self.learner.demos is None)
         self.random_seed_actions = random_seed
+        self.clip = EvalClip(self.eval_env, cfg) if t.eval_video else None
 
     # ---- checkpoint --------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -173,8 +214,11 @@ class Trainer:
         return {"episode_return": ep_ret, "episode_success": float(ep_succ), "action_sum": act_sum}
 
     def evaluate(self) -> dict[str, float]:
-        res = evaluate(self.learner, self.eval_env, self.cfg.train.eval_episodes)
+        res = evaluate(self.learner, self.eval_env, self.cfg.train.eval_episodes, self.clip)
+        res = {k: v for k, v in res.items() if k not in ("successes", "returns")}  # the per-episode lists
         self.run.log("eval", env_steps=self.learner.env_steps, **res)
+        if self.clip is not None:
+            self.run.video("eval/video", self.clip.take(), self.learner.env_steps, self.cfg.train.eval_video_fps)
         return res
 
     def train(self, resume: bool = True, on_step: Callable[[np.ndarray], None] | None = None) -> dict:
@@ -183,7 +227,7 @@ class Trainer:
         resumed = resume and self.resume()
         if not resumed:
             self.run.clear()
-            self.run.write_config(cfg)
+            self.run.write_config(cfg, str(lrn.device))
             bc_losses = self._pretrain()
             if bc_losses:
                 self.run.log("bc_pretrain", env_steps=0, steps=len(bc_losses), first_loss=bc_losses[0],
@@ -242,5 +286,8 @@ class Trainer:
         return tqdm(total=total, initial=initial, desc=desc, unit="step", dynamic_ncols=True)
 
     def close(self) -> None:
+        if self.clip is not None:
+            self.clip.close()
         self.env.close()
         self.eval_env.close()
+        self.run.close()

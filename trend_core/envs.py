@@ -14,40 +14,10 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-TASK_NAMES = ("button-press-v3", "drawer-open-v3", "hammer-v3")
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    name: str
-    num_demos: int  # paper: 1 / 2 / 3 demonstrations
-    camera: str  # Meta-World camera used for clips and VLM images
-    expert_policy: str  # class name in metaworld.policies
-    instruction: str  # goal text shown to annotators and VLMs
-
-
-TASKS: dict[str, TaskSpec] = {
-    "button-press-v3": TaskSpec(
-        "button-press-v3", 1, "corner", "SawyerButtonPressV3Policy",
-        "to push the red button on the yellow box all the way in"
-    ),
-    "drawer-open-v3": TaskSpec(
-        "drawer-open-v3", 2, "corner", "SawyerDrawerOpenV3Policy", "to open the drawer"
-    ),
-    "hammer-v3": TaskSpec(
-        "hammer-v3", 3, "corner3", "SawyerHammerV3Policy",
-        "to pick up the hammer and drive the nail into the box with it"
-    ),
-}
+# The task table lives in trend_core/tasks.py; its names stay importable from here.
+from trend_core.tasks import TASK_NAMES, TASKS, TaskSpec, task_spec  # noqa: F401
 
 EPISODE_LENGTH = 500  # Meta-World's max_path_length; episodes end by truncation, never terminally
-
-
-def task_spec(task: str) -> TaskSpec:
-    try:
-        return TASKS[task]
-    except KeyError:
-        raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASK_NAMES)}") from None
 
 
 class MetaWorldEnv:
@@ -57,7 +27,7 @@ class MetaWorldEnv:
     """
 
     def __init__(self, task: str, seed: int, episode_length: int = EPISODE_LENGTH):
-        task_spec(task)
+        spec = task_spec(task)
         import metaworld  # noqa: F401  (registers the gymnasium ids)
 
         with warnings.catch_warnings():
@@ -71,6 +41,9 @@ class MetaWorldEnv:
         self.seed = seed
         self.obs_dim = int(self.env.observation_space.shape[0])
         self.act_dim = int(self.env.action_space.shape[0])
+        if (self.obs_dim, self.act_dim) != (spec.obs_dim, spec.act_dim):  # the networks are sized from the table
+            raise ValueError(f"{task}: env has obs {self.obs_dim} / action {self.act_dim}, the task table says "
+                             f"{spec.obs_dim} / {spec.act_dim}")
         self.env.max_path_length = min(int(self.env.max_path_length), episode_length)
         self.max_steps = int(self.env.max_path_length)
         self._first_reset = True

@@ -1,59 +1,71 @@
-"""The run folder: resolved config, metrics (JSONL + CSV), checkpoints written atomically."""
+"""The run folder: config with provenance, metrics (through the sinks), checkpoints written atomically."""
 
 from __future__ import annotations
 
-import csv
 import json
-import math
 import os
-import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
-
-def _clean(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
+from trend_core.sinks import Metrics
 
 
-def write_json_atomic(path: Path, obj: Any) -> None:
+def write_json_atomic(path: Path, obj: Any, indent: int | None = None) -> None:
     """Readers (the status line, healthchecks, tests) never see a half-written file."""
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj))
+    tmp.write_text(json.dumps(obj, indent=indent))
     os.replace(tmp, path)
 
 
+def config_sections(doc: dict, model: type) -> dict:
+    """The keys of a stored config (config.json, a checkpoint's) that ``model`` validates: drops
+    ``provenance`` and, for the core's TrendConfig, the services' own sections."""
+    return {k: v for k, v in doc.items() if k in model.model_fields}
+
+
 class RunFolder:
-    def __init__(self, path: str | Path):
+    """``cfg`` (the run's TrendConfig) picks the metrics sinks (``train.sinks``); without it the
+    default ones. Every metric of a process goes through :meth:`log` (and :meth:`video`)."""
+
+    def __init__(self, path: str | Path, cfg: Any | None = None, sinks: Sequence[str] | None = None):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.ckpt_dir = self.path / "checkpoints"
         self.ckpt_dir.mkdir(exist_ok=True)
         self.metrics_path = self.path / "metrics.jsonl"
         self.eval_csv = self.path / "eval.csv"
+        if sinks is None:
+            sinks = cfg.train.sinks if cfg is not None else ("tensorboard",)
+        self.metrics = Metrics(self.path, sinks, cfg)
 
     def clear(self) -> None:
         """Start over: remove metrics and checkpoints of an earlier run in this folder."""
-        for p in (self.metrics_path, self.eval_csv, *self.ckpt_dir.glob("ckpt_*.pt")):
+        self.metrics.clear()
+        for p in self.ckpt_dir.glob("ckpt_*.pt"):
             p.unlink(missing_ok=True)
 
-    def write_config(self, cfg) -> None:
-        (self.path / "config.json").write_text(cfg.model_dump_json(indent=2))
+    def write_config(self, cfg, device: str | None = None) -> None:
+        """The config as the run's model dumps it, plus one key, ``provenance`` (commit, versions,
+        host, device), which readers that validate the config leave out (:func:`config_sections`)."""
+        from trend_core.learner import resolve_device
+        from trend_core.provenance import provenance
+
+        device = device or str(resolve_device(cfg.train.device))  # "auto" says nothing afterwards
+        doc = {**cfg.model_dump(mode="json"), "provenance": provenance(device)}
+        write_json_atomic(self.path / "config.json", doc, indent=2)
 
     def log(self, kind: str, **fields: Any) -> None:
-        rec = {"kind": kind, "time": time.time(), **{k: _clean(v) for k, v in fields.items()}}
-        with open(self.metrics_path, "a") as f:
-            f.write(json.dumps(rec) + "\n")
-        if kind == "eval":
-            new = not self.eval_csv.exists()
-            with open(self.eval_csv, "a", newline="") as f:
-                w = csv.writer(f)
-                if new:
-                    w.writerow(["env_steps", "success_rate", "mean_return"])
-                w.writerow([fields["env_steps"], fields["success_rate"], fields["mean_return"]])
+        self.metrics.log(kind, fields)
+
+    def video(self, tag: str, frames: np.ndarray, env_steps: int, fps: int = 20) -> None:
+        self.metrics.video(tag, frames, env_steps, fps)
+
+    def close(self) -> None:
+        self.metrics.close()
 
     def read_metrics(self, kind: str | None = None) -> list[dict]:
         if not self.metrics_path.exists():
@@ -68,16 +80,7 @@ class RunFolder:
 
     def truncate_metrics_after(self, env_steps: int) -> None:
         """On resume, drop records written after the checkpoint so curves have no duplicates."""
-        if not self.metrics_path.exists():
-            return
-        keep = [line for line in self.metrics_path.read_text().splitlines()
-                if line.strip() and json.loads(line).get("env_steps", 0) <= env_steps]
-        self.metrics_path.write_text("".join(line + "\n" for line in keep))
-        if self.eval_csv.exists():
-            rows = list(csv.reader(self.eval_csv.open()))
-            kept = [rows[0]] + [r for r in rows[1:] if int(r[0]) <= env_steps]
-            with open(self.eval_csv, "w", newline="") as f:
-                csv.writer(f).writerows(kept)
+        self.metrics.truncate_after(env_steps)
 
     def save_checkpoint(self, state: dict, env_steps: int, keep: int = 2) -> Path:
         """Write to a temp file and rename, so a crash never leaves a half-written checkpoint."""
