@@ -3,10 +3,15 @@
 Baseline ("plain SAC"): the way single-file implementations write it — two separate Q networks
 with their own forward passes, one optimiser each for Q, actor and temperature, fp32, no BC term.
 Ours: TrendLearner.update() — replay sampling, the alpha(t) demo share, SAC + lambda_BC * BC,
-fused twin critics — in fp32 and with bf16 autocast. Same sizes: batch 512, 3x256 networks,
-obs 39, action 4, replay of 100k transitions, one target update every 2 steps.
+fused twin critics — in fp32 and with bf16 autocast. Same sizes: batch 256 and 512, 3x256
+networks, obs 39, action 4, replay of 100k transitions, one target update every 2 steps.
+
+Both are warmed up, then timed in alternating chunks; the figure is the median of the per-chunk
+ratios with its range. The update's FLOPs (counted by torch) against what a back-to-back run of its
+own matmul shapes achieves gives the fraction of this CPU's usable peak.
 
     python bench/learner.py --quick
+    python bench/learner.py --device cuda          # on a GPU machine
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -100,63 +106,135 @@ def fill(n: int, rng):
         np.float32), "not_done": np.ones(n, np.float32)}
 
 
-def time_plain(data, n: int, warmup: int) -> float:
+def plain_stepper(data, batch: int, device: torch.device) -> Callable[[], None]:
     torch.manual_seed(0)
     sac = PlainSAC()
+    for m in (sac.actor, sac.qf1, sac.qf2, sac.qf1_t, sac.qf2_t):
+        m.to(device)
     rng = np.random.default_rng(0)
     size = len(data["obs"])
 
-    def batch():
-        i = rng.integers(0, size, BATCH)
-        return [torch.as_tensor(data[k][i]) for k in ("obs", "act", "reward", "next_obs", "not_done")]
-
-    for _ in range(warmup):
-        sac.update(*batch())
-    t = time.perf_counter()
-    for _ in range(n):
-        sac.update(*batch())
-    return n / (time.perf_counter() - t)
+    def step() -> None:
+        i = rng.integers(0, size, batch)
+        sac.update(*[torch.as_tensor(data[k][i], device=device) for k in ("obs", "act", "reward", "next_obs",
+                                                                           "not_done")])
+    return step
 
 
-def time_ours(data, n: int, warmup: int, bf16: bool) -> float:
+def ours_stepper(data, batch: int, bf16: bool, device: torch.device) -> Callable[[], None]:
     from trend_core.config import load_config
     from trend_core.demos import Demos
     from trend_core.learner import TrendLearner
 
-    cfg = load_config(environ={}, overrides={"sac": {"bf16": bf16}, "train": {"device": "cpu"}})
+    cfg = load_config(environ={}, overrides={"sac": {"bf16": bf16, "batch_size": batch},
+                                             "train": {"device": str(device)}})
     rng = np.random.default_rng(1)
     demo = Demos("button-press-v3", [rng.standard_normal((501, OBS)).astype(np.float32)],
                  [rng.uniform(-1, 1, (500, ACT)).astype(np.float32)], [np.zeros(500, np.float32)], [True], [0])
-    lrn = TrendLearner(cfg, OBS, ACT, demo, torch.device("cpu"))
+    lrn = TrendLearner(cfg, OBS, ACT, demo, device)
     size = len(data["obs"])
     lrn.replay.add_batch(data["obs"], data["act"], data["next_obs"], data["reward"], np.zeros(size, bool))
-    lrn.env_steps, lrn.reward_rounds = 10_000, 1  # alpha(t) = 0.45: 230 demo rows per batch, BC on
-    for _ in range(warmup):
-        lrn.update()
+    lrn.env_steps, lrn.reward_rounds = 10_000, 1  # alpha(t) = 0.45 of the batch from the demos, BC on
+    return lrn.update
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def interleaved(steppers: dict[str, Callable[[], None]], chunks: int, per_chunk: int, warmup: int,
+                device: torch.device) -> dict[str, list[float]]:
+    """Updates/s of each stepper in alternating chunks (the order rotates every chunk), after a
+    warm-up of each: this machine's speed drifts by 3x within an hour, so only ratios taken from
+    neighbouring chunks mean anything."""
+    for f in steppers.values():
+        for _ in range(warmup):
+            f()
+    sync(device)
+    names = list(steppers)
+    rates: dict[str, list[float]] = {n: [] for n in names}
+    for c in range(chunks):
+        for n in names[c % len(names):] + names[: c % len(names)]:
+            t = time.perf_counter()
+            for _ in range(per_chunk):
+                steppers[n]()
+            sync(device)
+            rates[n].append(per_chunk / (time.perf_counter() - t))
+    return rates
+
+
+def update_flops(step: Callable[[], None]) -> int:
+    """Floating-point operations of one update (forward, backward, optimiser), counted by torch."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc:
+        step()
+    return int(fc.get_total_flops())
+
+
+def matmul_peak(batch: int, bf16: bool, device: torch.device, reps: int = 200) -> float:
+    """FLOP/s of the update's own matmul shapes run back to back (critic and actor layers, forward
+    and both backward products): what this CPU gives these shapes, the roof the update is held to."""
+    dt = torch.bfloat16 if bf16 else torch.float32
+    shapes = [(batch, OBS + ACT, HID), (batch, HID, HID), (batch, HID, HID), (batch, HID, 1), (batch, OBS, HID),
+              (batch, HID, 2 * ACT)]
+    mats = [(torch.randn(m, k, dtype=dt, device=device), torch.randn(k, n, dtype=dt, device=device))
+            for m, k, n in shapes]
+    flops = sum(2 * m * k * n for m, k, n in shapes)
+    for a, b in mats * 10:
+        a @ b
+    sync(device)
     t = time.perf_counter()
-    for _ in range(n):
-        lrn.update()
-    return n / (time.perf_counter() - t)
+    for _ in range(reps):
+        for a, b in mats:
+            a @ b
+    sync(device)
+    return flops * reps / (time.perf_counter() - t)
+
+
+def _stats(xs: list[float]) -> dict[str, float]:
+    return {"median": float(np.median(xs)), "min": float(np.min(xs)), "max": float(np.max(xs))}
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--updates", type=int, default=500)
-    p.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    p.add_argument("--quick", action="store_true", help="fewer, shorter chunks (same warm-up)")
+    p.add_argument("--chunks", type=int, default=8, help="alternating chunks per batch size")
+    p.add_argument("--per-chunk", type=int, default=60, help="updates per chunk")
+    p.add_argument("--warmup", type=int, default=30, help="updates of each variant before timing")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (0: torch's choice)")
+    p.add_argument("--device", default="cpu", help="cpu | cuda")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    n, warm = (60, 10) if args.quick else (args.updates, 50)
+    device = torch.device(args.device)
+    chunks, per_chunk = (3, 20) if args.quick else (args.chunks, args.per_chunk)
     data = fill(100_000, np.random.default_rng(0))
-    plain = time_plain(data, n, warm)
-    ours32 = time_ours(data, n, warm, bf16=False)
-    ours16 = time_ours(data, n, warm, bf16=True)
-    print(f"plain SAC fp32: {plain:.1f} updates/s | ours SAC+BC fp32: {ours32:.1f} | ours SAC+BC bf16: {ours16:.1f}"
-          f" ({torch.get_num_threads()} threads)")
-    emit({"bench": "learner", "plain_updates_per_s": plain, "ours_fp32_updates_per_s": ours32,
-          "ours_bf16_updates_per_s": ours16, "ratio_fp32": ours32 / plain, "ratio": ours16 / plain,
-          "threads": torch.get_num_threads(), "updates": n})
+    out: dict[str, object] = {"bench": "learner", "device": str(device), "threads": torch.get_num_threads(),
+                              "chunks": chunks, "per_chunk": per_chunk, "warmup": args.warmup}
+    for batch in (256, 512):
+        steppers = {"plain": plain_stepper(data, batch, device), "ours_fp32": ours_stepper(data, batch, False, device),
+                    "ours_bf16": ours_stepper(data, batch, True, device)}
+        rates = interleaved(steppers, chunks, per_chunk, args.warmup, device)
+        ratio = [o / b for o, b in zip(rates["ours_bf16"], rates["plain"], strict=True)]
+        ratio32 = [o / b for o, b in zip(rates["ours_fp32"], rates["plain"], strict=True)]
+        flops = update_flops(steppers["ours_bf16"])
+        peak = matmul_peak(batch, True, device)
+        ups = float(np.median(rates["ours_bf16"]))
+        res = {"updates_per_s": {k: _stats(v) for k, v in rates.items()}, "ratio": _stats(ratio),
+               "ratio_fp32": _stats(ratio32), "update_gflop": flops / 1e9, "matmul_peak_gflops": peak / 1e9,
+               "peak_fraction": ups * flops / peak}
+        out[f"batch_{batch}"] = res
+        print(f"batch {batch}: plain {res['updates_per_s']['plain']['median']:.1f} | ours fp32 "
+              f"{res['updates_per_s']['ours_fp32']['median']:.1f} | ours bf16 {ups:.1f} updates/s; ratio bf16 "
+              f"{res['ratio']['median']:.2f} [{res['ratio']['min']:.2f}, {res['ratio']['max']:.2f}] fp32 "
+              f"{res['ratio_fp32']['median']:.2f}; {flops / 1e9:.2f} GFLOP an update, "
+              f"{100 * res['peak_fraction']:.0f}% of the {peak / 1e9:.0f} GFLOP/s its matmul shapes reach in bf16")
+    b512, b256 = out["batch_512"], out["batch_256"]
+    out.update(ratio=b512["ratio"]["median"], ratio_256=b256["ratio"]["median"],  # type: ignore[index]
+               peak_fraction=b512["peak_fraction"])  # type: ignore[index]
+    emit(out)
 
 
 if __name__ == "__main__":

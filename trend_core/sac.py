@@ -189,6 +189,10 @@ class SAC:
         info["critic_loss"] = critic_loss.detach()
 
         if self.updates % cfg.actor_update_every == 0:
+            # The actor's loss reaches the critic only through the action: with the critic's weights
+            # frozen, backward skips their gradients (a third of the actor phase's matmuls), which
+            # the next critic step would discard anyway.
+            self.critic.requires_grad_(False)
             with self._autocast():
                 a, logp, _ = self.actor.sample(actor_obs)
                 logp = logp.float()
@@ -205,6 +209,7 @@ class SAC:
                         info["bc_kept"] = keep.mean()
             self.actor_opt.zero_grad(set_to_none=True)
             total.backward()
+            self.critic.requires_grad_(True)
             self.actor_opt.step()
             alpha_loss = (self.alpha * (-logp.detach() - self.target_entropy)).mean()
             self.alpha_opt.zero_grad(set_to_none=True)
