@@ -329,22 +329,13 @@ class VlmClient:
         return VlmResult(answer, raw, False)
 
 
-# Square crops (fractions left, top, right, bottom) that drop the empty dark background above the
-# table in the default cameras and keep the arm and the task's objects.
-DEFAULT_CROPS: dict[str, tuple[float, float, float, float]] = {
-    "button-press-v3": (0.10, 0.15, 0.95, 1.0),
-    "drawer-open-v3": (0.10, 0.15, 0.95, 1.0),
-    "hammer-v3": (0.0, 0.0, 1.0, 1.0),
-}
-
-
 class VlmImages:
     """Which frames of each segment the VLM sees, cropped and resized (rendered in the caller's thread)."""
 
     def __init__(self, cfg, task: str):
         self.cfg = cfg
         self.renderer = SegmentRenderer(task, cfg.render_size, cfg.render_size, cfg.cameras.get(task))
-        self.crop = cfg.crops.get(task, DEFAULT_CROPS.get(task))
+        self.crop = cfg.crops.get(task, task_spec(task).crop)  # per task in trend_core/tasks.py
 
     def image(self, seg) -> bytes:
         frames = self.renderer.frames(seg, list(self.cfg.frames))
