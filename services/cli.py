@@ -42,7 +42,11 @@ def cmd_demos(args: argparse.Namespace) -> int:
     from trend_core.demos import collect_demos
     from trend_core.envs import task_spec
 
-    n = args.num if args.num is not None else task_spec(args.task).num_demos
+    try:
+        n = args.num if args.num is not None else task_spec(args.task).num_demos
+    except ValueError as e:
+        print(f"trend demos: {e}", file=sys.stderr)
+        return 2
     demos = collect_demos(args.task, n, args.seed)
     demos.save(args.out)
     print(json.dumps({"task": args.task, "demos": len(demos), "path": args.out,
@@ -123,9 +127,14 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from trend_core.driver import evaluate_checkpoint
+    from trend_core.provenance import provenance
 
-    if args.episodes < 1:
-        print(f"trend eval: --episodes must be at least 1 (got {args.episodes})", file=sys.stderr)
+    episodes = args.episodes if args.episodes is not None else (2 if args.video else 50)
+    if episodes < 1:
+        print(f"trend eval: --episodes must be at least 1 (got {episodes})", file=sys.stderr)
+        return 2
+    if args.video and len(args.checkpoints) != 1:
+        print("trend eval: --video takes one checkpoint", file=sys.stderr)
         return 2
     for ck in args.checkpoints:
         if not Path(ck).is_file():
@@ -135,13 +144,56 @@ def cmd_eval(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    here = provenance("cpu")  # what this evaluation ran with (the policy runs on the CPU)
     for ck in args.checkpoints:
         try:
-            res = evaluate_checkpoint(ck, args.episodes, args.seed)
+            if args.video:
+                from services.video import record_policy_video
+
+                res = record_policy_video(ck, args.video, episodes, args.seed, args.fps, args.size)
+                res = {k: v for k, v in res.items() if k != "provenance"}
+            else:
+                res = evaluate_checkpoint(ck, episodes, args.seed)
         except (KeyError, TypeError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
             print(f"trend eval: {ck} is not a TREND checkpoint ({type(e).__name__}: {e})", file=sys.stderr)
             return 2
-        print(json.dumps(res), flush=True)
+        print(json.dumps({**res, "provenance": here, "trained_with": _run_provenance(Path(ck))}), flush=True)
+    return 0
+
+
+def _run_provenance(ckpt: Path) -> dict | None:
+    """The provenance the run folder's config.json recorded (<run>/checkpoints/ckpt_*.pt), if any."""
+    cfg = ckpt.resolve().parent.parent / "config.json"
+    try:
+        return json.loads(cfg.read_text()).get("provenance")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def cmd_tasks(args: argparse.Namespace) -> int:
+    from trend_core import expert_success
+    from trend_core.tasks import TASKS
+
+    if args.measure:
+        def show(task: str, r: dict) -> None:
+            print(f"{task}: {r['successes']}/{r['episodes']}", file=sys.stderr, flush=True)
+
+        measured = expert_success.measure_all(episodes=args.episodes, seed=args.seed, progress=show)
+        expert_success.save(measured)
+    rates = expert_success.load()
+    if args.json:
+        print(json.dumps({name: {**spec.__dict__, "expert_success": rates.get(name)} for name, spec in TASKS.items()}))
+        return 0
+    print("| task | demos | camera | obs / act | expert success | instruction |")
+    print("|---|---|---|---|---|---|")
+    for name, spec in TASKS.items():
+        r = rates.get(name)
+        rate = f"{r['successes']}/{r['episodes']}" if r else "not measured"
+        print(f"| {name} | {spec.num_demos} | {spec.camera} | {spec.obs_dim} / {spec.act_dim} | {rate} | "
+              f"{spec.instruction} |")
+    weak = [f"{n} ({rates[n]['success_rate']:.0%})" for n in TASKS
+            if n in rates and rates[n]["success_rate"] < expert_success.WEAK]
+    print(f"\nexperts below {expert_success.WEAK:.0%} success: {', '.join(weak) if weak else 'none'}")
     return 0
 
 
@@ -204,10 +256,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="re-evaluate checkpoints' policies on fresh episodes (one JSON line each)")
     ev.add_argument("checkpoints", nargs="+", help="checkpoint files (runs/<run>/checkpoints/ckpt_*.pt)")
-    ev.add_argument("--episodes", type=int, default=50)
+    ev.add_argument("--episodes", type=int, help="episodes (default 50; 2 with --video)")
     ev.add_argument("--seed", type=int, help="eval env seed (default: run seed + 2,000,003, unused by the run)")
     ev.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ev.add_argument("--video", metavar="OUT.mp4", help="render the episodes to this MP4 (+ OUT.json: success, return)")
+    ev.add_argument("--fps", type=int, default=20, help="video frame rate")
+    ev.add_argument("--size", type=int, help="video frame size in pixels (default: env.render_width x height)")
     ev.set_defaults(func=cmd_eval)
+
+    ta = sub.add_parser("tasks", help="the task table: every Meta-World v3 task with its expert's measured success")
+    ta.add_argument("--measure", action="store_true",
+                    help="re-measure the experts and rewrite trend_core/expert_success.json (about a minute)")
+    ta.add_argument("--episodes", type=int, default=10, help="episodes per task when measuring")
+    ta.add_argument("--seed", type=int, default=0, help="env seed when measuring")
+    ta.add_argument("--json", action="store_true", help="the table as JSON")
+    ta.set_defaults(func=cmd_tasks)
 
     pl = sub.add_parser("plot", help="learning curves and clean-label ratio of one or more runs")
     pl.add_argument("runs", nargs="+", help="run folders")
@@ -216,7 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.set_defaults(func=cmd_plot)
 
     d = sub.add_parser("demos", help="record expert demonstrations with Meta-World's scripted policy")
-    d.add_argument("--task", default="button-press-v3")
+    d.add_argument("--task", default="button-press-v3", help="any task of `trend tasks`")
     d.add_argument("--num", type=int, help="number of demos (default: the paper's per-task count)")
     d.add_argument("--seed", type=int, default=10_000)
     d.add_argument("--out", required=True, help="output .npz path")

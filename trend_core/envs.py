@@ -28,6 +28,7 @@ class MetaWorldEnv:
 
     def __init__(self, task: str, seed: int, episode_length: int = EPISODE_LENGTH):
         spec = task_spec(task)
+        ensure_gl_backend()  # before metaworld imports mujoco, which picks its GL backend at import
         import metaworld  # noqa: F401  (registers the gymnasium ids)
 
         with warnings.catch_warnings():

@@ -76,9 +76,7 @@ class ClipRenderer:
         return path
 
     def _render(self, qid: int, which: int, payload: bytes) -> None:
-        import av
-
-        from services.labeller.render import SegmentRenderer
+        from services.labeller.render import SegmentRenderer, encode_mp4
 
         path = self.path(qid, which)
         if path.exists():
@@ -88,19 +86,7 @@ class ClipRenderer:
         q = pb.PreferenceQuery()
         q.ParseFromString(payload)
         seg = decode_segment(q.seg1 if which else q.seg0, q.run)
-        frames = self._renderer.frames(seg)
-        tmp = path.with_suffix(".tmp.mp4")
-        with av.open(str(tmp), "w", format="mp4", options={"movflags": "+faststart"}) as out:
-            stream = out.add_stream("libx264", rate=self.fps)
-            stream.width = stream.height = self.size
-            stream.pix_fmt = "yuv420p"
-            stream.options = {"crf": "23", "preset": "veryfast"}
-            for f in frames:
-                for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
-                    out.mux(packet)
-            for packet in stream.encode():
-                out.mux(packet)
-        tmp.replace(path)
+        encode_mp4(self._renderer.frames(seg), path, self.fps)  # the encoder `trend eval --video` uses too
 
     def close(self) -> None:
         self.pool.shutdown(wait=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from pathlib import Path
 
 import numpy as np
 
@@ -57,3 +58,39 @@ def png_bytes(frame: np.ndarray) -> bytes:
     buf = io.BytesIO()
     Image.fromarray(frame).save(buf, format="PNG")
     return buf.getvalue()
+
+
+def encode_mp4(frames, path, fps: int) -> None:
+    """H.264 MP4 (yuv420p, every browser plays it) of RGB uint8 frames, written to a temp file and
+    renamed so a reader never sees half a file. The labelling clips and `trend eval --video` use it."""
+    import av
+
+    path = Path(path)
+    tmp = path.with_suffix(".tmp.mp4")
+    with av.open(str(tmp), "w", format="mp4", options={"movflags": "+faststart"}) as out:
+        stream = None
+        for f in frames:
+            if stream is None:
+                stream = out.add_stream("libx264", rate=fps)
+                stream.height, stream.width = f.shape[:2]
+                stream.pix_fmt = "yuv420p"
+                stream.options = {"crf": "23", "preset": "veryfast"}
+            for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                out.mux(packet)
+        if stream is None:
+            raise ValueError("no frames to encode")
+        for packet in stream.encode():
+            out.mux(packet)
+    tmp.replace(path)
+
+
+def caption(frame: np.ndarray, text: str) -> np.ndarray:
+    """``text`` drawn on a dark band across the top of the frame (PIL's built-in font)."""
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(frame)
+    draw = ImageDraw.Draw(img)
+    box = draw.textbbox((3, 2), text)
+    draw.rectangle((0, 0, img.width, box[3] + 2), fill=(0, 0, 0))
+    draw.text((3, 2), text, fill=(255, 255, 255))
+    return np.asarray(img)
