@@ -18,6 +18,7 @@ def _config_value(cfg: dict, dotted: str):
 
 def load_run(run: Path) -> dict:
     cfg = json.loads((run / "config.json").read_text())
+    provenance = cfg.pop("provenance", None)  # commit, versions, host, device (absent in older runs)
     evals = []
     if (run / "eval.csv").exists():
         with open(run / "eval.csv") as f:
@@ -30,7 +31,8 @@ def load_run(run: Path) -> dict:
                 clean.append((int(rec["env_steps"]), float(rec["clean_ratio"])))
                 if rec.get("clean_ratio_last_epoch") is not None:
                     clean_last_epoch.append((int(rec["env_steps"]), float(rec["clean_ratio_last_epoch"])))
-    return {"config": cfg, "eval": evals, "clean": clean, "clean_last_epoch": clean_last_epoch}
+    return {"config": cfg, "provenance": provenance, "eval": evals, "clean": clean,
+            "clean_last_epoch": clean_last_epoch}
 
 
 def _mean_std(curves: list[list[tuple[int, float]]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
