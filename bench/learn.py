@@ -173,7 +173,7 @@ def summarise(run: dict, budgets: list[int]) -> dict:
             "labels": int(rounds[-1]["labels_total"]) if rounds else 0,
             "env_steps": int(trains[-1]["env_steps"]) if trains else (int(steps[-1]) if len(steps) else 0),
             "reward_true_pair_acc_last": rounds[-1].get("reward_true_pair_acc") if rounds else None,
-            "config": data["config"]}
+            "config": data["config"], "provenance": data["provenance"]}  # what the run was produced with
 
 
 def _metrics(run_dir: Path) -> list[dict]:
