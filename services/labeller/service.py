@@ -19,6 +19,7 @@ from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
 from services.labeller.backends import ScriptedBackend, VlmBackend
 from services.labeller.store import LabelStore, StoredLabel
+from trend_core.sinks import Metrics
 
 MAX_REPLY_LABELS = 5000  # per get (labeller.reply_limit, at most this); a learner asks again from the last seq
 
@@ -60,6 +61,8 @@ class LabellerService:
 
             self.pool = ThreadPoolExecutor(self.backend.max_concurrency, thread_name_prefix="vlm")
         self.status_path = db.parent / "status.json"
+        self.metrics = Metrics(db.parent, cfg.train.sinks, cfg)  # labeller/metrics.jsonl, TensorBoard, ...
+        self._last_record: dict | None = None
         self._last_retry = time.time()
         self._last_status = 0.0
 
@@ -110,6 +113,7 @@ class LabellerService:
             if self.fallback is not None:
                 self.fallback.close()
             self.store.close()
+            self.metrics.close()
 
     def _on_query(self, payload: bytes) -> None:
         try:
@@ -201,9 +205,14 @@ class LabellerService:
         from trend_core.runfolder import write_json_atomic
 
         self._last_status = time.time()
-        write_json_atomic(self.status_path, {
-            "mode": self.cfg.labeller.mode, "answered": self.answered, "inflight": len(self.inflight),
-            "counters": self.drops.snapshot(), **self.store.counts(), **self.store.accuracy(), "time": time.time()})
+        counts, counters = self.store.counts(), self.drops.snapshot()
+        status = {"answered": self.answered, "inflight": len(self.inflight), **counts, **self.store.accuracy()}
+        write_json_atomic(self.status_path, {"mode": self.cfg.labeller.mode, "counters": counters, **status,
+                                             "time": time.time()})
+        record = {**status, **{f"counter/{k}": v for k, v in counters.items()}}
+        if record != self._last_record:  # to the metrics sinks when something changed, against labels stored
+            self.metrics.log("labeller", record, step=counts["labels"])
+            self._last_record = record
 
     def _label_msg(self, s: StoredLabel) -> pb.PreferenceLabel:
         return pb.PreferenceLabel(run=self.cfg.run, query_id=s.query_id, choice=s.choice, source=s.source,

@@ -91,10 +91,12 @@ class Metrics:
             self._sinks = [sink_class(n)(self.folder, self.cfg) for n in self.names]
         return self._sinks
 
-    def log(self, kind: str, fields: dict[str, Any]) -> None:
+    def log(self, kind: str, fields: dict[str, Any], step: int | None = None) -> None:
+        """``step``: the x-axis; default the record's env_steps, else its number within its kind."""
         n = self._counts.get(kind, 0)
         self._counts[kind] = n + 1
-        step = int(fields["env_steps"]) if isinstance(fields.get("env_steps"), int | np.integer) else n
+        if step is None:
+            step = int(fields["env_steps"]) if isinstance(fields.get("env_steps"), int | np.integer) else n
         wall = time.time()
         for s in self.sinks:
             s.log(kind, step, wall, fields)

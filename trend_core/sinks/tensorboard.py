@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import socket
 import time
 from pathlib import Path
@@ -17,6 +18,8 @@ from typing import Any
 import numpy as np
 
 from trend_core.sinks import Sink, scalars
+
+_TAG = re.compile(r"[^\w./-]")  # characters TensorBoard's tag names do not take (e.g. "labeller:failed")
 
 
 def gif_bytes(frames: np.ndarray, fps: int) -> bytes:
@@ -49,8 +52,8 @@ class TensorBoardSink(Sink):
         self._writer.flush()
 
     def log(self, kind: str, step: int, wall_time: float, fields: dict[str, Any]) -> None:
-        values = [self._Summary.Value(tag=f"{kind}/{k}", simple_value=v) for k, v in scalars(fields).items()
-                  if k != "env_steps"]
+        values = [self._Summary.Value(tag=_TAG.sub("_", f"{kind}/{k}"), simple_value=v)
+                  for k, v in scalars(fields).items() if k != "env_steps"]
         if values:
             self._write(self._Event(wall_time=wall_time, step=step, summary=self._Summary(value=values)))
 
