@@ -307,6 +307,12 @@ class LearnerService:
                              **as_floats(getattr(self, "last_info", {})))
             first, _ = self.seg_versions.get(a, (seg.policy_version, 0))
             self.seg_versions[a] = (first, seg.policy_version)
+            if self._round_due():  # open the round at the env step it is due, as `trend train` does
+                break
+
+    def _round_due(self) -> bool:
+        return (self.round_deadline is None and self.learner.wants_queries() and bool(self.labellers)
+                and time.time() >= self.round_retry_at)
 
     def _drain_labels(self) -> None:
         for _key, payload in self.label_inbox.drain():
@@ -421,7 +427,7 @@ class LearnerService:
         now = time.time()
         if self.round_deadline is None:
             # Queries published while no labeller listens would be lost: wait for one to be alive.
-            if not lrn.wants_queries() or not self.labellers or now < self.round_retry_at:
+            if not self._round_due():
                 return
             queries = lrn.make_queries()
             for q in queries:
@@ -432,6 +438,7 @@ class LearnerService:
                 self.session.put(self.keys.query(q.query_id), msg.SerializeToString())
             self.round_deadline = now + self.cfg.learner.label_timeout_s
             self.round_started = now
+            self.round_asked_at = lrn.env_steps
             self.round_labels = 0
             return
         if lrn.pending and now < self.round_deadline:
@@ -446,7 +453,8 @@ class LearnerService:
             self.run.log("reward_skipped", env_steps=lrn.env_steps, abandoned=abandoned)
             return
         stats = lrn.train_reward()
-        self.run.log("reward", env_steps=lrn.env_steps, round=lrn.reward_rounds, labels_new=labels_new,
+        self.run.log("reward", env_steps=lrn.env_steps, asked_at=getattr(self, "round_asked_at", None),
+                     round=lrn.reward_rounds, labels_new=labels_new,
                      abandoned=abandoned, wait_s=now - self.round_started, reward_epochs=stats.epochs,
                      reward_acc=stats.train_acc, reward_loss=stats.loss, selected_frac=stats.selected_frac,
                      clean_ratio=stats.clean_ratio, clean_ratio_last_epoch=stats.clean_ratio_last_epoch,
