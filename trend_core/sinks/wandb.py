@@ -38,8 +38,13 @@ class WandbSink(Sink):
             self._run.log({**values, "env_steps": step})
 
     def video(self, tag: str, frames: np.ndarray, step: int, fps: int) -> None:
-        # W&B takes (T, C, H, W).
-        self._run.log({tag: self._wandb.Video(np.transpose(frames, (0, 3, 1, 2)), fps=fps), "env_steps": step})
+        # The TensorBoard sink's GIF, from a file: W&B encodes numpy frames only with moviepy installed.
+        from trend_core.sinks.tensorboard import gif_bytes
+
+        path = self.folder / "wandb_media" / f"{tag.replace('/', '_')}_{step:09d}.gif"
+        path.parent.mkdir(exist_ok=True)
+        path.write_bytes(gif_bytes(frames, fps))
+        self._run.log({tag: self._wandb.Video(str(path)), "env_steps": step})
 
     def close(self) -> None:
         self._run.finish()
