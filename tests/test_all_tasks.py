@@ -91,3 +91,14 @@ def test_measured_expert_success_covers_every_task_and_trend_tasks_prints_it(cap
     assert main(["tasks", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["hammer-v3"]["num_demos"] == 3 and doc["hammer-v3"]["expert_success"] == rates["hammer-v3"]
+
+
+def test_measuring_an_expert_counts_seeded_episodes_and_the_cache_round_trips(tmp_path):
+    a = expert_success.measure("reach-v3", episodes=2, seed=0)
+    assert a == expert_success.measure("reach-v3", episodes=2, seed=0)  # seeded: the same episodes
+    assert a["episodes"] == 2 and a["successes"] == round(a["success_rate"] * 2)
+    assert a["successes"] == 0 or 0 < a["median_steps_to_success"] <= 500
+    expert_success.save({"reach-v3": a}, tmp_path / "rates.json")
+    doc = json.loads((tmp_path / "rates.json").read_text())
+    assert doc["measured_with"]["mujoco"] == mujoco.__version__ and expert_success.load(tmp_path / "rates.json") == {
+        "reach-v3": a}
