@@ -102,3 +102,14 @@ def test_measuring_an_expert_counts_seeded_episodes_and_the_cache_round_trips(tm
     doc = json.loads((tmp_path / "rates.json").read_text())
     assert doc["measured_with"]["mujoco"] == mujoco.__version__ and expert_success.load(tmp_path / "rates.json") == {
         "reach-v3": a}
+
+
+def test_the_readme_shows_what_trend_tasks_prints(capsys):
+    from pathlib import Path
+
+    assert main(["tasks"]) == 0
+    printed = [line for line in capsys.readouterr().out.splitlines() if line]
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text().splitlines()
+    start = readme.index(printed[0])
+    assert readme[start:start + len(printed) - 1] == printed[:-1]  # the table, row for row
+    assert f"`{printed[-1]}`" in readme  # and the line naming the weak experts

@@ -70,7 +70,7 @@ _ROWS: tuple[TaskSpec, ...] = (
     _high("door-lock-v3", "DoorLock", "to turn the lock on the door downwards"),
     _high("door-open-v3", "DoorOpen", "to pull the door open by its handle"),
     _high("door-unlock-v3", "DoorUnlock", "to turn the lock on the door to unlock it"),
-    _near("hand-insert-v3", "HandInsert", "to push the puck into the hole in the table"),
+    _near("hand-insert-v3", "HandInsert", "to put the puck into the hole in the table"),
     _t("drawer-close-v3", "DrawerClose", "to push the drawer shut"),
     _t("drawer-open-v3", "DrawerOpen", "to open the drawer", num_demos=2),
     _near("faucet-open-v3", "FaucetOpen", "to turn the faucet's handle to open it"),
