@@ -8,6 +8,7 @@ so a killed process leaves a readable file.
 from __future__ import annotations
 
 import io
+import itertools
 import os
 import re
 import socket
@@ -19,6 +20,7 @@ import numpy as np
 
 from trend_core.sinks import Sink, scalars
 
+_WRITERS = itertools.count()  # this process's writers, for unique file names
 _TAG = re.compile(r"[^\w./-]")  # characters TensorBoard's tag names do not take (e.g. "labeller:failed")
 
 
@@ -41,8 +43,9 @@ class TensorBoardSink(Sink):
         from tensorboard.summary.writer.record_writer import RecordWriter
 
         self._Event, self._SessionLog, self._Summary = Event, SessionLog, Summary
-        # TensorBoard's own naming: a new file per process, never appended to by two writers.
-        name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.trend"
+        # TensorBoard's own naming: a new file per writer, never appended to by two.
+        name = (f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}."
+                f"{next(_WRITERS)}.trend")
         folder.mkdir(parents=True, exist_ok=True)
         self._writer = RecordWriter(open(folder / name, "ab"))  # noqa: SIM115 (open for the sink's life)
         self._write(Event(wall_time=time.time(), step=0, file_version="brain.Event:2"))
