@@ -112,3 +112,10 @@ def test_trend_eval_video_renders_the_policy_with_success_and_return_per_episode
     assert frames[10][:8].mean() < 60 < frames[10][20:].mean()
     assert line["task"] == TASK and line["provenance"]["packages"]["metaworld"]
     assert line["trained_with"] == json.loads((door_run / "config.json").read_text())["provenance"]
+
+
+def test_a_run_folders_config_json_loads_as_a_config_file(door_run):
+    from trend_core.config import load_config
+
+    cfg = load_config(door_run / "config.json", environ={})
+    assert cfg.env.task == TASK and cfg.train.eval_video_size == CLIP

@@ -304,6 +304,7 @@ def load_config(
             raise ConfigError(f"config file {p} is not valid {p.suffix[1:].upper() or 'TOML'}: {e}") from None
         if not isinstance(data, dict):
             raise ConfigError(f"config file {p} must hold a table of sections")
+        data.pop("provenance", None)  # a run folder's config.json: what produced it, not a setting
         source = str(p)
     env = _env_overrides(dict(os.environ if environ is None else environ))
     if env:
