@@ -115,7 +115,7 @@ def test_trend_eval_video_renders_the_policy_with_success_and_return_per_episode
 
 
 def test_a_run_folders_config_json_loads_as_a_config_file(door_run):
-    from trend_core.config import load_config
+    from services.config import load_service_config  # what `trend train -c` loads (all sections)
 
-    cfg = load_config(door_run / "config.json", environ={})
+    cfg = load_service_config(door_run / "config.json", environ={})
     assert cfg.env.task == TASK and cfg.train.eval_video_size == CLIP
