@@ -9,6 +9,7 @@ eval.csv). Adding a sink is adding one file.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import math
 import time
 from collections.abc import Sequence
@@ -59,9 +60,14 @@ def sink_class(name: str) -> type[Sink]:
 def check_sink_name(name: str) -> str:
     """Config validation: the name imports as a sink (a missing optional package, e.g. wandb, is
     reported when the sink opens, so configs stay loadable where it is not installed)."""
-    spec = importlib.util.find_spec(name if "." in name else f"{__name__}.{name}")
+    module = name if "." in name else f"{__name__}.{name}"
+    try:
+        spec = importlib.util.find_spec(module)
+    except ModuleNotFoundError:  # a dotted name whose package is missing
+        spec = None
     if spec is None:
-        raise ValueError(f"unknown metrics sink {name!r}: no module trend_core/sinks/{name}.py")
+        where = f"trend_core/sinks/{name}.py" if "." not in name else module
+        raise ValueError(f"unknown metrics sink {name!r}: no module {where}")
     return name
 
 
