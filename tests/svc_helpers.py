@@ -70,6 +70,13 @@ def metrics(run_dir: Path, kind: str | None = None) -> list[dict]:
     return out
 
 
+def since_resume(run_dir: Path, kind: str) -> list[dict]:
+    """Records of one kind written after the last resume (a first incarnation logs its own)."""
+    resumes = metrics(run_dir, "resume")
+    t0 = resumes[-1]["time"] if resumes else 0.0
+    return [r for r in metrics(run_dir, kind) if r["time"] >= t0]
+
+
 def wait_for(cond: Callable[[], object], timeout: float, what: str, interval: float = 0.2):
     deadline = time.time() + timeout
     while time.time() < deadline:

@@ -14,7 +14,7 @@ from services.bus.codec import encode_segment
 from services.labeller.store import LabelStore
 from services.launcher import Launcher
 from tests.human_helpers import segments
-from tests.svc_helpers import metrics, status, wait_for, write_config
+from tests.svc_helpers import metrics, since_resume, status, wait_for, write_config
 
 pytestmark = pytest.mark.slow
 
@@ -75,8 +75,9 @@ def test_a_resumed_learner_pages_through_every_label_since_its_checkpoint(tmp_pa
             wait_for(lambda: _labels_held(la.run_dir, n), 150, f"the learner to hold all {n} stored labels")
         except AssertionError:
             raise AssertionError(f"the learner holds {status(la.run_dir).get('labels')} of {n} labels") from None
-        rec = metrics(la.run_dir, "recovered")[-1]
-        assert rec["recovered_labels"] == n and rec["label_seq"] == n  # every stored label, the cursor at the last
+        recs = wait_for(lambda: since_resume(la.run_dir, "recovered"), 30, "the recovery's record")
+        # every stored label, the cursor at the last (a labeller joining later may start a second, empty recovery)
+        assert sum(r["recovered_labels"] for r in recs) == n and recs[0]["label_seq"] == n
     finally:
         la.stop()
     # the cursor was checkpointed: the next resume asks only for what came after
@@ -93,11 +94,12 @@ def test_a_learner_resumed_while_the_labeller_is_down_goes_on_and_recovers_when_
         wait_for(lambda: status(la.run_dir).get("time", 0) > t0 and status(la.run_dir).get("recovering"), 60,
                  "the resumed learner's loop, still recovering")
         time.sleep(8)  # more than one 5 s query timeout: the learner has asked and got no answer
-        assert status(la.run_dir)["labels"] == 0 and not metrics(la.run_dir, "recovered")
+        assert status(la.run_dir)["labels"] == 0 and not since_resume(la.run_dir, "recovered")
         la.start_labeller()
         wait_for(lambda: _labels_held(la.run_dir, len(stored)), 90, "the stored labels once the labeller is up")
-        rec = metrics(la.run_dir, "recovered")[-1]
-        assert rec["recovered_labels"] == len(stored) and rec["attempts"] >= 2
-        assert not status(la.run_dir)["recovering"]
+        # the labeller's arrival (its liveliness token) may start a second recovery: it finds nothing new
+        wait_for(lambda: not status(la.run_dir)["recovering"], 30, "the recovery to end")
+        recs = since_resume(la.run_dir, "recovered")
+        assert sum(r["recovered_labels"] for r in recs) == len(stored) and recs[0]["attempts"] >= 2
     finally:
         la.stop()

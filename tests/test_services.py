@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from services.launcher import Launcher
-from tests.svc_helpers import metrics, status, stored_labels, wait_for, write_config
+from tests.svc_helpers import metrics, since_resume, status, stored_labels, wait_for, write_config
 
 pytestmark = pytest.mark.slow
 
@@ -93,12 +93,12 @@ def test_learner_killed_and_restarted_resumes_and_holds_every_stored_label(launc
     la.children.remove(learner)
     la.start_learner()
     wait_for(lambda: metrics(la.run_dir, "resume"), 60, "the learner to resume")
-    wait_for(lambda: metrics(la.run_dir, "recovered"), 60, "the labels stored since the checkpoint")
+    wait_for(lambda: since_resume(la.run_dir, "recovered"), 60, "the labels stored since the checkpoint")
     wait_for(lambda: la.child("learner").proc.poll() is not None, 120, "the run to finish")
     assert la.child("learner").proc.returncode == 0
     st = status(la.run_dir)
     assert st["done"] and st["env_steps"] >= 1600
-    rec = metrics(la.run_dir, "recovered")[-1]
+    rec = since_resume(la.run_dir, "recovered")[0]  # the resume's (a labeller joining may start another)
     assert rec["recovered_labels"] > 0  # labels stored after the checkpoint came back from the labeller
     assert rec["label_seq"] >= before
     # once recovered, the learner holds exactly every stored label up to its cursor
