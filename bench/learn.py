@@ -53,6 +53,8 @@ CPU_20K = ["train.torch_threads=1", "train.eval_every=2500", "sac.seed_steps=500
            "reward.num_interact=2500", "reward.reward_batch=200", "reward.max_feedback=1200",
            "sac.init_temperature=0.01", "reward.reinit_each_round=true", "reward.warmup_epochs=10"]
 
+CALIB = [*CPU_20K, "train.eval_every=5000", "train.checkpoint_every=10000", "train.checkpoint_keep=10"]
+
 PROTOCOLS = {
     # 2-core CPU, the earlier protocol: Button-Press, eps 0.4, 1 demo, 20k env steps. The first 5k act
     # with the BC policy, then 200 queries every 2.5k steps (1,200 labels). SAC's initial temperature
@@ -61,11 +63,19 @@ PROTOCOLS = {
     "cpu-20k": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2],
                 "methods": ["trend", "pebble", "bc"], "steps": 20_000, "parallel": 2, "final_episodes": 100,
                 "set": CPU_20K},
-    # The oracle-calibrated CPU protocol (README): the budget at which SAC + BC on the true reward
-    # reaches >= 90% re-evaluated success; the rest as cpu-20k, queries every 5k steps.
+    # Calibrating the budget: SAC + BC on the true reward with cpu-20k's SAC/BC settings, 100k steps,
+    # every 10k-step checkpoint kept and re-evaluated on 100 episodes (oracle_budget in the report).
+    "oracle-calib": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+                     "seeds": [0, 1, 2, 3, 4], "methods": ["oracle"], "steps": 100_000, "parallel": 2,
+                     "final_episodes": 100, "set": CALIB},
+    # The oracle-calibrated CPU protocol (README): the calibrated budget; a first round of 400 queries
+    # when the 5k BC-policy seed steps are done, then 400 every 10k steps (4,000 labels; PEBBLE/RIME's
+    # Meta-World budgets are 10k-20k), 20 epochs a round with a 5-epoch keep-rate warm-up (so the
+    # keep-rate reaches gamma); Q-filtered BC. Every method gets the same settings.
     "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2, 3, 4],
-            "methods": ["oracle", "trend", "pebble", "bc"], "steps": 100_000, "parallel": 2, "final_episodes": 100,
-            "set": [*CPU_20K, "train.eval_every=5000", "train.checkpoint_every=10000", "train.checkpoint_keep=10"]},
+            "methods": ["trend", "pebble", "oracle", "bc"], "steps": 100_000, "parallel": 2, "final_episodes": 100,
+            "set": [*CALIB, "reward.num_interact=10000", "reward.reward_batch=400", "reward.max_feedback=4000",
+                    "reward.epochs=20", "reward.warmup_epochs=5", "bc.q_filter=true"]},
     # The paper's settings as far as it states them (PEBBLE's otherwise): 1M steps, batch 512, fp32,
     # 100 queries every 5k steps; all three tasks and noise levels, five seeds.
     "gpu": {"config": "configs/button-press.toml", "tasks": ["button-press-v3", "drawer-open-v3", "hammer-v3"],
@@ -93,7 +103,7 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
     checkpoint it kept)."""
     run_dir = out / run_name(method, task, eps, seed)
     sets = [f"run={method}", f"env.task={task}", f"teacher.eps={eps}", f"train.seed={seed}", *extra,
-            *METHODS[method]]
+            *METHODS[method], *method_extras(method, extra)]
     args = [sys.executable, "-m", "services.cli", "train", "-c", str(ROOT / config), "--run-dir", str(run_dir),
             "--steps", str(steps), "--no-progress"]
     for s in sets:
@@ -115,6 +125,16 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
         done["reeval_curve"] = checkpoint_reevals(run_dir, final_episodes)
         record_path.write_text(json.dumps(done, indent=1))
     return {"method": method, "task": task, "eps": eps, "seed": seed, "run_dir": str(run_dir), **done}
+
+
+def method_extras(method: str, sets: list[str]) -> list[str]:
+    """Settings a method's own paper prescribes that depend on the protocol: RIME ramps its reward
+    learning rate over the first third of the feedback budget and stops early on its own targets."""
+    if method != "rime":
+        return []
+    budgets = [int(s.split("=", 1)[1]) for s in sets if s.startswith("reward.max_feedback=")]
+    budget = budgets[-1] if budgets else 20_000
+    return [f"reward.lr_warmup_labels={max(1, budget // 3)}", "reward.early_stop_on=selected"]
 
 
 def _trend_eval(ckpts: list[Path], episodes: int) -> list[dict]:

@@ -75,6 +75,12 @@ class RewardConfig(_Section):
     max_feedback: int = Field(20_000, ge=0)  # total query budget of a run
     epochs: int = Field(10, ge=1)  # reward_update: epochs per round
     early_stop_acc: float = Field(0.97, gt=0, le=1)
+    # What the early stop measures: accuracy against the given labels (PEBBLE), or against the
+    # targets the selector actually trained on (RIME: selected pairs, flips applied).
+    early_stop_on: Literal["labels", "selected"] = "labels"
+    # Linear warm-up of the reward learning rate with the labels received (None: off; RIME ramps
+    # its optimiser over the first third of the feedback budget).
+    lr_warmup_labels: int | None = Field(None, ge=1)
     segment_length: int = Field(50, ge=2, le=500)
     bf16: bool = False  # bf16 autocast for reward training (CPU/GPU)
     # Peer losses for selection: "cached" reuses each model's prediction from its own last pass over

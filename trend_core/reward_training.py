@@ -21,7 +21,7 @@ from trend_core.reward import (
     prob_second_preferred,
     segment_returns,
 )
-from trend_core.selection import Selector
+from trend_core.selection import make_selector
 
 
 class PreferenceDataset:
@@ -77,8 +77,9 @@ class RewardTrainer:
         self.ensemble = ensemble
         self.cfg = cfg
         self.device = device
-        self.selector = Selector(cfg)
+        self.selector = make_selector(cfg)
         self.opts = [torch.optim.Adam(m.parameters(), lr=cfg.lr) for m in ensemble.members]
+        self.rounds = 0
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.epochs_done = 0
@@ -93,24 +94,38 @@ class RewardTrainer:
                     early_stop_acc: float | None = None) -> RoundStats:
         epochs = self.cfg.epochs if epochs is None else epochs
         early = self.cfg.early_stop_acc if early_stop_acc is None else early_stop_acc
-        self.selector.start_round()
+        self.rounds += 1
+        self.selector.start_round(fresh_models=self.cfg.reinit_each_round)
         if self.cfg.reinit_each_round:
             self._reinitialise()
+        self._set_lr(len(data))
         stats = RoundStats()
         for epoch in range(epochs):
             # The selector's warm-up counts epochs over the whole run, not per round: only a
             # model that has not yet learned anything should train on every pair (with fresh
             # models each round, that is every round's first epochs).
             ep = self.train_epoch(data, epoch if self.cfg.reinit_each_round else self.epochs_done)
+            self.selector.end_epoch()
             self.epochs_done += 1
             stats.epochs = epoch + 1
             stats.train_acc, stats.loss, stats.selected_frac = ep["acc"], ep["loss"], ep["selected_frac"]
             stats.epoch_clean_ratio.append(ep["clean_ratio"])
-            if ep["acc"] >= early:
+            # PEBBLE stops on accuracy against the given labels; RIME on the targets it trained on
+            # (selected, flips applied), which a noisy label set can reach.
+            if ep["acc_selected" if self.cfg.early_stop_on == "selected" else "acc"] >= early:
                 break
         valid = [c for c in stats.epoch_clean_ratio if c == c]
         stats.clean_ratio = float(np.mean(valid)) if valid else float("nan")
         return stats
+
+    def _set_lr(self, labels: int) -> None:
+        """reward.lr_warmup_labels: the learning rate ramps linearly with the labels received (RIME
+        ramps its reward optimiser over the first third of its feedback budget)."""
+        warm = self.cfg.lr_warmup_labels
+        lr = self.cfg.lr if not warm else self.cfg.lr * min(1.0, max(labels, 1) / warm)
+        for opt in self.opts:
+            for group in opt.param_groups:
+                group["lr"] = lr
 
     def _reinitialise(self) -> None:
         """Fresh weights (seeded by run seed, round and member), fresh optimisers, empty peer cache;
@@ -118,7 +133,7 @@ class RewardTrainer:
         cuda = [self.device.index or 0] if self.device.type == "cuda" else []
         with torch.random.fork_rng(devices=cuda):
             for i, m in enumerate(self.ensemble.members):
-                torch.manual_seed(self.seed * 1_000_003 + self.selector.rounds * 1000 + i)
+                torch.manual_seed(self.seed * 1_000_003 + self.rounds * 1000 + i)
                 for layer in m.modules():
                     if isinstance(layer, torch.nn.Linear):
                         layer.reset_parameters()
@@ -132,9 +147,10 @@ class RewardTrainer:
             grown[:, : self._cache.shape[1]] = self._cache
             self._cache = grown
         if n == 0:
-            return {"acc": 0.0, "loss": 0.0, "selected_frac": 0.0, "clean_ratio": float("nan")}
+            return {"acc": 0.0, "acc_selected": 0.0, "loss": 0.0, "selected_frac": 0.0, "clean_ratio": float("nan")}
         perms = [self.rng.permutation(n) for _ in range(k_models)]
         correct = total = 0
+        sel_correct = sel_total = 0
         loss_sum = 0.0
         kept = slots = clean = known = 0
         for start in range(0, n, bs):
@@ -171,8 +187,12 @@ class RewardTrainer:
 
                 loss_sum += loss.item() * len(idx)
                 decided = y != 0.5
-                correct += int(((own.detach()[:, 1] > own.detach()[:, 0]).float() == y)[decided].sum())
+                pred = (own.detach()[:, 1] > own.detach()[:, 0]).float()
+                correct += int((pred == y)[decided].sum())
                 total += int(decided.sum())
+                sel_decided = mask & (target != 0.5)
+                sel_correct += int((pred == target)[sel_decided].sum())
+                sel_total += int(sel_decided.sum())
                 kept += int(mask.sum())
                 slots += len(idx)
                 yt = data.y_true[idx]
@@ -183,6 +203,7 @@ class RewardTrainer:
                     known += int(m_np.sum())
         return {
             "acc": correct / max(total, 1),
+            "acc_selected": sel_correct / max(sel_total, 1),  # against the targets trained on
             "loss": loss_sum / (n * k_models),
             "selected_frac": kept / max(slots, 1),
             "clean_ratio": clean / known if known else float("nan"),
@@ -198,9 +219,8 @@ class RewardTrainer:
 
     def state_dict(self) -> dict:
         return {"opts": [o.state_dict() for o in self.opts], "rng": self.rng.bit_generator.state,
-                "epochs_done": self.epochs_done, "cache": self._cache.copy(),
-                "selector": {"rounds": self.selector.rounds, "kl_max": self.selector._kl_max,
-                             "kl_var": self.selector._kl_var}}
+                "epochs_done": self.epochs_done, "cache": self._cache.copy(), "rounds": self.rounds,
+                "selector": self.selector.state_dict()}
 
     def load_state_dict(self, s: dict) -> None:
         for o, so in zip(self.opts, s["opts"], strict=True):
@@ -208,6 +228,6 @@ class RewardTrainer:
         self.rng.bit_generator.state = s["rng"]
         self.epochs_done = s["epochs_done"]
         self._cache = s["cache"].copy()
-        self.selector.rounds = s["selector"]["rounds"]
-        self.selector._kl_max = s["selector"]["kl_max"]
-        self.selector._kl_var = s["selector"]["kl_var"]
+        sel = s["selector"]
+        self.rounds = s.get("rounds", sel.get("rounds", 0))  # older checkpoints kept it in the selector
+        self.selector.load_state_dict(sel)
