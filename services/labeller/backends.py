@@ -1,64 +1,60 @@
-"""Labelling backends: given a decoded query, produce a label. ``scripted`` lives here; the VLM and
-human modes plug in behind the same interface."""
+"""The scripted and VLM labelling backends (the human one is in human.py), behind base.LabelBackend."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from services.bus import trend_pb2 as pb
 from services.bus.codec import y_to_choice
-from trend_core.config import TeacherConfig
+from services.labeller.base import Answer, LabelBackend
 from trend_core.segments import Segment
 from trend_core.teacher import ScriptedTeacher
 
 
-@dataclass
-class Answer:
-    choice: int  # PreferenceLabel.Choice
-    source: str
-    annotator: str = ""
-    raw: str = ""
-
-
-class ScriptedBackend:
+class ScriptedBackend(LabelBackend):
     """The scripted noisy teacher. Each query's coin flips come from a generator seeded by the
     query id, so a label does not depend on arrival order or on labeller restarts."""
 
     name = "scripted"
-    asynchronous = False
 
-    def __init__(self, cfg: TeacherConfig):
-        self.cfg = cfg
+    def __init__(self, cfg: Any, db_dir: Path, counters: Any):
+        super().__init__(cfg, db_dir, counters)
+        self.teacher_cfg = cfg.teacher
 
     def label(self, query_id: int, seg0: Segment, seg1: Segment) -> Answer:
-        teacher = ScriptedTeacher(self.cfg, np.random.default_rng([self.cfg.seed, query_id]))
+        tc = self.teacher_cfg
+        teacher = ScriptedTeacher(tc, np.random.default_rng([tc.seed, query_id]))
         lab = teacher.label(seg0.rewards[None].astype(np.float64), seg1.rewards[None].astype(np.float64))
         y = float(lab.y[0])
-        return Answer(choice=y_to_choice(y), source="scripted", annotator=f"eps={self.cfg.eps:g}",
+        return Answer(choice=y_to_choice(y), source="scripted", annotator=f"eps={tc.eps:g}",
                       raw=pb.PreferenceLabel.Choice.Name(y_to_choice(y)))
 
 
-class VlmBackend:
-    """Gemini through one of the two SDKs (services/labeller/vlm.py). Rendering happens in the
-    labeller's loop (``prepare``); the HTTP work runs in worker threads (``run``)."""
+class VlmBackend(LabelBackend):
+    """A VLM through one of the SDKs of services/labeller/vlm.py (Gemini's two, or any
+    OpenAI-compatible server). Rendering happens in the labeller's loop (``prepare``); the HTTP
+    work runs in worker threads (``run``)."""
 
     name = "vlm"
     asynchronous = True
 
-    def __init__(self, cfg, task: str, log_path, counters):
-        from services.labeller.vlm import BACKENDS, VlmClient, VlmImages, VlmLog, read_api_key
+    def __init__(self, cfg: Any, db_dir: Path, counters: Any):
+        super().__init__(cfg, db_dir, counters)
+        from services.labeller.vlm import BACKENDS, VlmClient, VlmImages, VlmLog, key_sources, read_api_key
 
         vc = cfg.labeller.vlm
-        key = read_api_key(vc.api_key_env)
+        env_var, file_var = key_sources(vc)
+        key = read_api_key(env_var, file_var)
         if not key:
-            raise ValueError(f"vlm mode needs an API key in ${vc.api_key_env} or a file named by $GEMINI_API_KEY_FILE")
+            raise ValueError(f"vlm mode ({vc.backend}) needs an API key in ${env_var} or a file named by ${file_var}")
         self.sdk = BACKENDS[vc.backend](vc.model, key, vc.base_url, vc.timeout_s, vc.temperature)
         del key  # the key lives only inside the SDK client
-        self.log = VlmLog(log_path)
-        self.client = VlmClient(vc, self.sdk, self.log, task, counters)
-        self.images = VlmImages(vc, task)
+        self.log = VlmLog(self.db_dir / "vlm.sqlite3")
+        self.client = VlmClient(vc, self.sdk, self.log, cfg.env.task, counters)
+        self.images = VlmImages(vc, cfg.env.task)
         self.source = f"vlm:{vc.model}"
         self.max_concurrency = vc.max_concurrency
         self.retry_failed_after_s = vc.retry_failed_after_s

@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import hmac
 import random
-import secrets
 import threading
 import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from fastapi import Depends, FastAPI, HTTPException, Query, Request
 from fastapi import Path as PathParam
@@ -24,12 +23,11 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.bus import trend_pb2 as pb
 from services.bus.codec import decode_segment
-from services.labeller.store import true_preference
+from services.labeller.base import LabelBackend
+from services.labeller.store import Rejected
 from trend_core.envs import task_spec
 
 STATIC = Path(__file__).parent / "static"
-FIRST, SECOND, EQUAL, NOPREF = (pb.PreferenceLabel.FIRST, pb.PreferenceLabel.SECOND, pb.PreferenceLabel.EQUAL,
-                                pb.PreferenceLabel.NO_PREFERENCE)
 
 
 def load_tokens(tokens: dict[str, str], tokens_file: str | None) -> dict[str, str]:
@@ -96,12 +94,10 @@ def build_app(store, cfg, offer: tuple[str, ...] = ("pending",)) -> FastAPI:
     """``offer``: the query statuses handed to annotators (a VLM labeller's fallback offers only the
     queries it gave up on)."""
     hc = cfg.labeller.human
-    offer_sql = ",".join("?" * len(offer))
     tokens = load_tokens(hc.tokens, hc.tokens_file)
     task = cfg.env.task
     clips = ClipRenderer(task, store.path.parent / "clips", hc.clip_size, hc.clip_fps)
     rng = random.Random(hc.shuffle_seed)  # None: OS entropy; a seed makes tests' presentations repeatable
-    lock = threading.Lock()
     app = FastAPI(title="TREND labelling", version="1",
                   description="Preference labelling for TREND: lease a query, watch both clips, answer.")
     app.state.clips = clips
@@ -145,62 +141,25 @@ def build_app(store, cfg, offer: tuple[str, ...] = ("pending",)) -> FastAPI:
     @app.get("/api/next", summary="Lease the next query for this annotator",
              responses={204: {"description": "nothing to label right now"}})
     def next_query(who: str = Depends(annotator)):
-        now = time.time()
-        with lock, store.transaction() as db:
-            row = db.execute("SELECT query_id, lease_id, expires FROM leases WHERE annotator=? AND expires>? "
-                             "ORDER BY query_id LIMIT 1", (who, now)).fetchone()
-            if row is not None and row[1] is None:  # a lease written before leases had ids
-                row = (row[0], secrets.token_hex(16), row[2])
-                db.execute("UPDATE leases SET lease_id=? WHERE query_id=?", (row[1], row[0]))
-            if row is None:
-                cand = db.execute(
-                    "SELECT q.id FROM queries q LEFT JOIN labels l ON l.query_id=q.id "
-                    "LEFT JOIN leases s ON s.query_id=q.id AND s.expires>? "
-                    "WHERE q.task=? AND l.seq IS NULL AND s.query_id IS NULL AND q.status IN (" + offer_sql + ") "
-                    "ORDER BY q.id LIMIT 1", (now, task, *offer)).fetchone()
-                if cand is None and hc.overlap > 0:  # a second opinion, for agreement statistics
-                    for (qid,) in db.execute(
-                            "SELECT q.id FROM queries q JOIN labels l ON l.query_id=q.id "
-                            "LEFT JOIN leases s ON s.query_id=q.id AND s.expires>? WHERE s.query_id IS NULL AND "
-                            "(SELECT COUNT(*) FROM annotations a WHERE a.query_id=q.id)=1 AND NOT EXISTS "
-                            "(SELECT 1 FROM annotations a WHERE a.query_id=q.id AND a.annotator=?) ORDER BY q.id",
-                            (now, who)).fetchall():
-                        if overlap_query(qid):
-                            cand = (qid,)
-                            break
-                if cand is None:
-                    return Response(status_code=204)
-                # A fresh lease id per presentation: a page still showing an older one cannot answer for it.
-                row = (cand[0], secrets.token_hex(16), now + hc.lease_s)
-                db.execute("INSERT OR REPLACE INTO leases(query_id, annotator, swapped, expires, lease_id) "
-                           "VALUES (?,?,?,?,?)", (row[0], who, int(rng.random() < 0.5), row[2], row[1]))
-            mine = db.execute("SELECT COUNT(*) FROM annotations WHERE annotator=?", (who,)).fetchone()[0]
-            pending = db.execute("SELECT COUNT(*) FROM queries q LEFT JOIN labels l ON l.query_id=q.id "
-                                 "WHERE l.seq IS NULL").fetchone()[0]
-        qid = row[0]
-        return {"query_id": qid, "task": task, "instruction": task_spec(task).instruction, **presentation(qid, row[1]),
-                "lease_expires": row[2], "lease_s": hc.lease_s,
-                "progress": {"labelled_by_you": mine, "pending": pending}}
-
-    def own_lease(db, qid: int | None, lease_id: str, who: str) -> tuple[int, int, float] | None:
-        """(query_id, swapped, expires) of this annotator's lease with this id, if it still exists. A
-        lease is replaced (new id) when someone leases the query again, and deleted when answered."""
-        sql = "SELECT query_id, swapped, expires FROM leases WHERE lease_id=? AND annotator=?"
-        row = db.execute(sql + ("" if qid is None else " AND query_id=?"),
-                         (lease_id, who) if qid is None else (lease_id, who, qid)).fetchone()
-        return tuple(row) if row else None
+        got = store.lease_next(who, task, offer, hc.lease_s, lambda: rng.random() < 0.5,
+                               overlap_query if hc.overlap > 0 else None)
+        if got is None:
+            return Response(status_code=204)
+        lease, progress = got
+        qid = lease.query_id
+        return {"query_id": qid, "task": task, "instruction": task_spec(task).instruction,
+                **presentation(qid, lease.lease_id), "lease_expires": lease.expires, "lease_s": hc.lease_s,
+                "progress": progress}
 
     @app.post("/api/leases/{lease_id}/renew", summary="Keep holding a leased query while its clips are open",
               responses={409: {"description": "the lease is gone: expired and leased again, or answered"}})
     def renew(lease_id: str = PathParam(pattern=LEASE_ID), who: str = Depends(annotator)) -> dict:
-        with lock, store.transaction() as db:
-            lease = own_lease(db, None, lease_id, who)
-            if lease is None:
-                raise HTTPException(409, "this lease is no longer yours (it expired and the query was leased "
-                                         "again, or it was answered); load the next query")
-            expires = time.time() + hc.lease_s
-            db.execute("UPDATE leases SET expires=? WHERE lease_id=?", (expires, lease_id))
-        return {"query_id": lease[0], "lease_id": lease_id, "lease_expires": expires, "lease_s": hc.lease_s}
+        lease = store.renew_lease(lease_id, who, hc.lease_s)
+        if lease is None:
+            raise HTTPException(409, "this lease is no longer yours (it expired and the query was leased "
+                                     "again, or it was answered); load the next query")
+        return {"query_id": lease.query_id, "lease_id": lease_id, "lease_expires": lease.expires,
+                "lease_s": hc.lease_s}
 
     @app.get("/api/queries/{qid}/clip/{side}", summary="One clip of a query as H.264 MP4",
              response_class=FileResponse, responses={200: {"content": {"video/mp4": {}}},
@@ -211,14 +170,12 @@ def build_app(store, cfg, offer: tuple[str, ...] = ("pending",)) -> FastAPI:
         if payload is None:
             raise HTTPException(404, "no such query")
         if lease is not None:
-            with lock, store.transaction() as db:
-                held = own_lease(db, qid, lease, who)
+            held = store.own_lease(qid, lease, who)
             if held is None:
                 raise HTTPException(409, "this lease is no longer yours; load the next query")
-            swapped = bool(held[1])
+            swapped = held.swapped
         else:  # no lease named: the annotator's current lease, else the natural order
-            r = store.execute("SELECT swapped FROM leases WHERE query_id=? AND annotator=?", (qid, who))
-            swapped = bool(r and r[0][0])
+            swapped = store.shown_swapped(qid, who)
         which = (1 if side == "left" else 0) if swapped else (0 if side == "left" else 1)
         try:
             path = clips.clip(qid, which, payload)
@@ -232,91 +189,36 @@ def build_app(store, cfg, offer: tuple[str, ...] = ("pending",)) -> FastAPI:
     def submit(qid: int, body: LabelIn, who: str = Depends(annotator)) -> dict:
         if not 0 <= qid < 2**63:
             raise HTTPException(404, "no such query")
-        now = time.time()
-        with lock, store.transaction() as db:
-            if db.execute("SELECT 1 FROM queries WHERE id=?", (qid,)).fetchone() is None:
-                raise HTTPException(404, "no such query")
-            mine = db.execute("SELECT choice, raw, lease_id FROM annotations WHERE query_id=? AND annotator=?",
-                              (qid, who)).fetchone()
-            if mine is not None:
-                # the same button for the same presentation again is a resend (its swap was undone then)
-                if mine[2] != body.lease_id or mine[1] != body.choice:
-                    raise HTTPException(409, "you already labelled this query differently")
-                seq = db.execute("SELECT seq FROM labels WHERE query_id=?", (qid,)).fetchone()
-                return {"query_id": qid, "choice": pb.PreferenceLabel.Choice.Name(mine[0]), "seq": seq[0] if seq
-                        else None, "idempotent": True}
-            lease = own_lease(db, qid, body.lease_id, who)
-            if lease is None:
-                # Never read with someone else's presentation: the lease named is gone or not this annotator's.
-                other = db.execute("SELECT annotator, expires FROM leases WHERE query_id=?", (qid,)).fetchone()
-                why = ("another annotator holds this query" if other and other[0] != who and other[1] > now
-                       else "this lease is no longer yours (it expired and the query was leased again, or it was "
-                            "answered)")
-                raise HTTPException(409, why)
-            swapped = bool(lease[1])
-            choice = {"equal": EQUAL, "skip": NOPREF}.get(body.choice)
-            if choice is None:  # undo the page's left/right swap
-                choice = (FIRST if body.choice == "left" else SECOND) if not swapped else \
-                    (SECOND if body.choice == "left" else FIRST)
-            label = db.execute("SELECT seq FROM labels WHERE query_id=?", (qid,)).fetchone()
-            if label is not None and not overlap_query(qid):
-                raise HTTPException(409, "this query is already labelled")
-            db.execute("INSERT INTO annotations(query_id, annotator, choice, raw, created, lease_id) "
-                       "VALUES (?,?,?,?,?,?)", (qid, who, choice, body.choice, now, body.lease_id))
-            if label is None:
-                cur = db.execute("INSERT INTO labels(query_id, choice, source, annotator, raw, created) "
-                                 "VALUES (?,?,?,?,?,?)", (qid, choice, "human", who, body.choice, now))
-                db.execute("UPDATE queries SET status='labelled' WHERE id=?", (qid,))
-                seq = cur.lastrowid
-            else:
-                seq = label[0]
-            db.execute("DELETE FROM leases WHERE query_id=?", (qid,))
-        return {"query_id": qid, "choice": pb.PreferenceLabel.Choice.Name(choice), "seq": seq, "idempotent": False}
+        try:
+            done = store.submit_annotation(qid, who, body.lease_id, body.choice, overlap_query(qid))
+        except Rejected as e:
+            raise HTTPException(404 if e.reason == "not_found" else 409, e.message) from None
+        return {"query_id": qid, "choice": pb.PreferenceLabel.Choice.Name(done.choice), "seq": done.seq,
+                "idempotent": done.idempotent}
 
     @app.get("/api/stats", summary="Progress, per-annotator counts, agreement and accuracy")
     def stats(who: str = Depends(annotator)) -> dict:
-        counts = store.counts()
-        per = {}
-        for name, n, skipped in store.execute(
-                "SELECT annotator, COUNT(*), SUM(choice=?) FROM annotations GROUP BY annotator", (NOPREF,)):
-            per[name] = {"labels": n, "skipped": skipped}
-        hour = store.execute("SELECT COUNT(*) FROM annotations WHERE created>?", (time.time() - 3600,))[0][0]
-        pairs = store.execute(
-            "SELECT a.choice, b.choice FROM annotations a JOIN annotations b ON a.query_id=b.query_id AND a.id<b.id "
-            "WHERE a.choice!=? AND b.choice!=?", (NOPREF, NOPREF))
-        agreement = sum(a == b for a, b in pairs) / len(pairs) if pairs else None
-        skipped = store.execute("SELECT COUNT(*) FROM labels WHERE choice=?", (NOPREF,))[0][0]
-        acc = store.accuracy()
-        for name, choice, payload in store.execute(
-                "SELECT a.annotator, a.choice, q.payload FROM annotations a JOIN queries q ON q.id=a.query_id "
-                "WHERE a.choice IN (?, ?)", (FIRST, SECOND)):
-            truth = true_preference(payload)
-            if truth is not None:
-                d = per[name]
-                d["checked"] = d.get("checked", 0) + 1
-                d["correct"] = d.get("correct", 0) + int((choice == SECOND) == (truth == 1.0))
-        for d in per.values():
-            d["accuracy"] = d.pop("correct", 0) / d["checked"] if d.get("checked") else None
-        return {"pending": counts["queries_pending"], "labelled": counts["labels"] - skipped, "skipped": skipped,
-                "per_annotator": per, "labels_last_hour": hour, "agreement": agreement,
-                "agreement_pairs": len(pairs), "accuracy": acc["accuracy"], "you": who}
+        counts, st = store.counts(), store.annotator_stats()
+        return {"pending": counts["queries_pending"], "labelled": counts["labels"] - st["skipped"],
+                "skipped": st["skipped"], "per_annotator": st["per_annotator"],
+                "labels_last_hour": st["labels_last_hour"], "agreement": st["agreement"],
+                "agreement_pairs": st["agreement_pairs"], "accuracy": store.accuracy()["accuracy"], "you": who}
 
     return app
 
 
-class HumanBackend:
+class HumanBackend(LabelBackend):
     """Human mode: no automatic answers; the HTTP app writes labels, the loop publishes them."""
 
     name = "human"
-    asynchronous = False
     external = True
+    offer: tuple[str, ...] = ("pending",)  # the query statuses annotators are offered
 
-    def __init__(self, cfg, db_dir: Path, offer: tuple[str, ...] = ("pending",)):
-        self.cfg = cfg
-        self.offer = offer
+    def __init__(self, cfg: Any, db_dir: Path, counters: Any):
+        super().__init__(cfg, db_dir, counters)
         self.server = None
 
-    def start(self, store, drops) -> None:
+    def start(self, store) -> None:
         import uvicorn
 
         hc = self.cfg.labeller.human
@@ -337,3 +239,9 @@ class HumanBackend:
             self.server.should_exit = True
             self.thread.join(10)
             self.app.state.clips.close()
+
+
+class HumanFallback(HumanBackend):
+    """The labelling page beside a VLM (labeller.vlm.human_fallback): only the queries it gave up on."""
+
+    offer = ("exhausted",)

@@ -17,24 +17,11 @@ from services.bus.codec import BadMessage, DropCounter, decode_segment, parse
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
-from services.labeller.backends import ScriptedBackend, VlmBackend
+from services.labeller.base import LabelError, make_backend
 from services.labeller.store import LabelStore, StoredLabel
 from trend_core.sinks import Metrics
 
 MAX_REPLY_LABELS = 5000  # per get (labeller.reply_limit, at most this); a learner asks again from the last seq
-
-
-def make_backend(cfg: ServiceConfig, db_dir: Path, counters: DropCounter):
-    mode = cfg.labeller.mode
-    if mode == "scripted":
-        return ScriptedBackend(cfg.teacher)
-    if mode == "vlm":
-        return VlmBackend(cfg, cfg.env.task, db_dir / "vlm.sqlite3", counters)
-    if mode == "human":
-        from services.labeller.human import HumanBackend
-
-        return HumanBackend(cfg, db_dir)
-    raise NotImplementedError(f"labeller mode {mode!r} is not available in this build")
 
 
 class LabellerService:
@@ -45,18 +32,18 @@ class LabellerService:
         db = Path(cfg.labeller.db) if cfg.labeller.db else Path(run_dir) / "labeller" / "labels.sqlite3"
         self.store = LabelStore(db)
         self.drops = DropCounter()  # dropped messages and backend outcomes, by reason
-        self.backend = make_backend(cfg, db.parent, self.drops)
+        self.backend = make_backend(cfg.labeller.mode, cfg, db.parent, self.drops)
         self.fallback = None  # the labelling page for queries the VLM gave up on
         if cfg.labeller.mode == "vlm" and cfg.labeller.vlm.human_fallback:
-            from services.labeller.human import HumanBackend
+            from services.labeller.human import HumanFallback
 
-            self.fallback = HumanBackend(cfg, db.parent, offer=("exhausted",))
+            self.fallback = HumanFallback(cfg, db.parent, self.drops)
         self.stop_requested = False
         self.answered = 0
         self.inflight: set[int] = set()
         self.results: queue.Queue = queue.Queue()
         self.pool = None
-        if getattr(self.backend, "asynchronous", False):
+        if self.backend.asynchronous:
             from concurrent.futures import ThreadPoolExecutor
 
             self.pool = ThreadPoolExecutor(self.backend.max_concurrency, thread_name_prefix="vlm")
@@ -84,11 +71,10 @@ class LabellerService:
         signal.signal(signal.SIGTERM, self.request_stop)
         signal.signal(signal.SIGINT, self.request_stop)
         try:
-            if hasattr(self.backend, "start"):
-                self.backend.start(self.store, self.drops)
+            self.backend.start(self.store)
             if self.fallback is not None:
-                self.fallback.start(self.store, self.drops)
-            if not getattr(self.backend, "external", False):
+                self.fallback.start(self.store)
+            if not self.backend.external:
                 for qid in self.store.pending_queries():  # stored before a crash, never answered
                     self._answer(qid)
             while not self.stop_requested and (until is None or time.time() < until):
@@ -108,8 +94,7 @@ class LabellerService:
             self.write_status()
             self.token.undeclare()
             self.session.close()
-            if hasattr(self.backend, "close"):
-                self.backend.close()
+            self.backend.close()
             if self.fallback is not None:
                 self.fallback.close()
             self.store.close()
@@ -128,7 +113,7 @@ class LabellerService:
             self.drops.add(f"query:{e.reason}")
             return
         self.store.add_query(q.id, q.task, q.round, payload)
-        if not getattr(self.backend, "external", False):  # human mode: annotators pull queries over HTTP
+        if not self.backend.external:  # human mode: annotators pull queries over HTTP
             self._answer(q.id)
 
     def _answer(self, qid: int) -> None:
@@ -152,8 +137,6 @@ class LabellerService:
         fut.add_done_callback(lambda f, qid=qid: self.results.put((qid, f)))
 
     def _drain_results(self) -> None:
-        from services.labeller.vlm import VlmError
-
         while True:
             try:
                 qid, fut = self.results.get_nowait()
@@ -164,8 +147,8 @@ class LabellerService:
                 continue
             try:
                 ans = fut.result()
-            except VlmError as e:  # never a label: failed, counted, retried (a bounded number of times)
-                self._failed(qid, e.kind, str(e), attempt=e.kind != "circuit_open")
+            except LabelError as e:  # never a label: failed, counted, retried (a bounded number of times)
+                self._failed(qid, e.kind, str(e), attempt=e.attempted)
                 continue
             except Exception as e:  # noqa: BLE001 (a backend bug must not kill the labeller)
                 self._failed(qid, type(e).__name__, f"{type(e).__name__}: {e}")
@@ -174,11 +157,11 @@ class LabellerService:
 
     def _failed(self, qid: int, kind: str, message: str, attempt: bool = True) -> None:
         self.drops.add(f"labeller:failed:{kind}")
-        if self.store.mark_failed(qid, message, getattr(self.backend, "max_attempts", None), attempt):
+        if self.store.mark_failed(qid, message, self.backend.max_attempts, attempt):
             self.drops.add("labeller:exhausted")  # offered to annotators when labeller.vlm.human_fallback is on
 
     def _retry_failed(self) -> None:
-        every = getattr(self.backend, "retry_failed_after_s", None)
+        every = self.backend.retry_failed_after_s
         if every is None or time.time() - self._last_retry < every:
             return
         self._last_retry = time.time()
@@ -237,6 +220,9 @@ class LabellerService:
                 payload = self.store.query_payload(s.query_id)
                 if payload is not None:
                     rec.query.ParseFromString(payload)
+                    if rec.query.run != self.cfg.run:  # imported from another run (trend labels import)
+                        for m in (rec.query, rec.query.seg0, rec.query.seg1):
+                            m.run = self.cfg.run
                 query.reply(self.keys.labels, rec.SerializeToString())
             query.reply(self.keys.labels, pb.LabelRecord().SerializeToString())  # end marker: "I answered"
             query.drop()

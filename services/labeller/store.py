@@ -7,9 +7,11 @@ for "everything since N".
 
 from __future__ import annotations
 
+import secrets
 import sqlite3
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -76,6 +78,43 @@ class StoredLabel:
     annotator: str
     raw: str
     created: float
+
+
+@dataclass
+class Lease:
+    query_id: int
+    lease_id: str
+    expires: float
+    swapped: bool  # left/right swapped on the page for this presentation
+
+
+@dataclass
+class Submitted:
+    query_id: int
+    choice: int
+    seq: int | None
+    idempotent: bool  # a resend of an answer already stored
+
+
+class Rejected(Exception):
+    """An annotation the store refused: ``reason`` is not_found or conflict."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason, self.message = reason, message
+
+
+def button_choice(button: str, swapped: bool) -> int:
+    """The page's button (left / right / equal / skip, as shown) -> PreferenceLabel.Choice, with the
+    presentation's left/right swap undone: left shows sigma_0 unless swapped."""
+    c = pb.PreferenceLabel
+    if button == "equal":
+        return c.EQUAL
+    if button == "skip":
+        return c.NO_PREFERENCE
+    if button not in ("left", "right"):
+        raise ValueError(f"unknown button {button!r}")
+    return c.FIRST if (button == "left") != swapped else c.SECOND
 
 
 class LabelStore:
@@ -248,3 +287,137 @@ class LabelStore:
             n = self._db.execute("SELECT COUNT(*) FROM labels").fetchone()[0]
         return {"queries_pending": q.get("pending", 0), "queries_labelled": q.get("labelled", 0),
                 "queries_failed": q.get("failed", 0), "queries_exhausted": q.get("exhausted", 0), "labels": n}
+
+    # ---- the human API: leases, annotations, statistics (the HTTP handlers only map results to HTTP) ----
+    def lease_next(self, who: str, task: str, offer: tuple[str, ...], lease_s: float, draw_swap: Callable[[], bool],
+                   second_opinion: Callable[[int], bool] | None = None) -> tuple[Lease, dict[str, int]] | None:
+        """This annotator's current lease, else a new one on the oldest unlabelled query in ``offer``
+        statuses nobody holds, else (``second_opinion`` says which) a labelled query with one annotation
+        that is not theirs; None when there is nothing. Returns the lease and the annotator's progress."""
+        now = time.time()
+        slots = ",".join("?" * len(offer))
+        with self.transaction() as db:
+            row = db.execute("SELECT query_id, lease_id, expires, swapped FROM leases WHERE annotator=? AND expires>? "
+                             "ORDER BY query_id LIMIT 1", (who, now)).fetchone()
+            if row is not None and row[1] is None:  # a lease written before leases had ids
+                row = (row[0], secrets.token_hex(16), row[2], row[3])
+                db.execute("UPDATE leases SET lease_id=? WHERE query_id=?", (row[1], row[0]))
+            if row is None:
+                cand = db.execute(
+                    "SELECT q.id FROM queries q LEFT JOIN labels l ON l.query_id=q.id "
+                    "LEFT JOIN leases s ON s.query_id=q.id AND s.expires>? "
+                    f"WHERE q.task=? AND l.seq IS NULL AND s.query_id IS NULL AND q.status IN ({slots}) "
+                    "ORDER BY q.id LIMIT 1", (now, task, *offer)).fetchone()
+                if cand is None and second_opinion is not None:  # for agreement statistics
+                    for (qid,) in db.execute(
+                            "SELECT q.id FROM queries q JOIN labels l ON l.query_id=q.id "
+                            "LEFT JOIN leases s ON s.query_id=q.id AND s.expires>? WHERE s.query_id IS NULL AND "
+                            "(SELECT COUNT(*) FROM annotations a WHERE a.query_id=q.id)=1 AND NOT EXISTS "
+                            "(SELECT 1 FROM annotations a WHERE a.query_id=q.id AND a.annotator=?) ORDER BY q.id",
+                            (now, who)).fetchall():
+                        if second_opinion(qid):
+                            cand = (qid,)
+                            break
+                if cand is None:
+                    return None
+                # A fresh lease id per presentation: a page still showing an older one cannot answer for it.
+                row = (cand[0], secrets.token_hex(16), now + lease_s, int(draw_swap()))
+                db.execute("INSERT OR REPLACE INTO leases(query_id, annotator, swapped, expires, lease_id) "
+                           "VALUES (?,?,?,?,?)", (row[0], who, row[3], row[2], row[1]))
+            mine = db.execute("SELECT COUNT(*) FROM annotations WHERE annotator=?", (who,)).fetchone()[0]
+            pending = db.execute("SELECT COUNT(*) FROM queries q LEFT JOIN labels l ON l.query_id=q.id "
+                                 "WHERE l.seq IS NULL").fetchone()[0]
+        return Lease(row[0], row[1], row[2], bool(row[3])), {"labelled_by_you": mine, "pending": pending}
+
+    @staticmethod
+    def _own_lease(db, qid: int | None, lease_id: str, who: str) -> Lease | None:
+        """This annotator's lease with this id, if it still exists. A lease is replaced (new id) when
+        someone leases the query again, and deleted when answered."""
+        sql = "SELECT query_id, lease_id, expires, swapped FROM leases WHERE lease_id=? AND annotator=?"
+        row = db.execute(sql + ("" if qid is None else " AND query_id=?"),
+                         (lease_id, who) if qid is None else (lease_id, who, qid)).fetchone()
+        return Lease(row[0], row[1], row[2], bool(row[3])) if row else None
+
+    def own_lease(self, qid: int | None, lease_id: str, who: str) -> Lease | None:
+        with self._lock:
+            return self._own_lease(self._db, qid, lease_id, who)
+
+    def renew_lease(self, lease_id: str, who: str, lease_s: float) -> Lease | None:
+        with self.transaction() as db:
+            lease = self._own_lease(db, None, lease_id, who)
+            if lease is None:
+                return None
+            lease.expires = time.time() + lease_s
+            db.execute("UPDATE leases SET expires=? WHERE lease_id=?", (lease.expires, lease_id))
+        return lease
+
+    def shown_swapped(self, qid: int, who: str) -> bool:
+        """Whether this annotator's current lease of the query shows it swapped (no lease: not swapped)."""
+        with self._lock:
+            r = self._db.execute("SELECT swapped FROM leases WHERE query_id=? AND annotator=?", (qid, who)).fetchone()
+        return bool(r and r[0])
+
+    def submit_annotation(self, qid: int, who: str, lease_id: str, button: str, second_opinion: bool) -> Submitted:
+        """Commit an annotator's button for the presentation ``lease_id`` showed: an annotation and,
+        if the query has none yet, its label. The same button for the same lease again is a resend.
+        Raises Rejected("not_found" | "conflict", why)."""
+        now = time.time()
+        with self.transaction() as db:
+            if db.execute("SELECT 1 FROM queries WHERE id=?", (qid,)).fetchone() is None:
+                raise Rejected("not_found", "no such query")
+            mine = db.execute("SELECT choice, raw, lease_id FROM annotations WHERE query_id=? AND annotator=?",
+                              (qid, who)).fetchone()
+            if mine is not None:
+                if mine[2] != lease_id or mine[1] != button:
+                    raise Rejected("conflict", "you already labelled this query differently")
+                seq = db.execute("SELECT seq FROM labels WHERE query_id=?", (qid,)).fetchone()
+                return Submitted(qid, mine[0], seq[0] if seq else None, True)
+            lease = self._own_lease(db, qid, lease_id, who)
+            if lease is None:
+                # Never read with someone else's presentation: the lease named is gone or not this annotator's.
+                other = db.execute("SELECT annotator, expires FROM leases WHERE query_id=?", (qid,)).fetchone()
+                raise Rejected("conflict", "another annotator holds this query" if other and other[0] != who
+                               and other[1] > now else "this lease is no longer yours (it expired and the query "
+                               "was leased again, or it was answered)")
+            choice = button_choice(button, lease.swapped)
+            label = db.execute("SELECT seq FROM labels WHERE query_id=?", (qid,)).fetchone()
+            if label is not None and not second_opinion:
+                raise Rejected("conflict", "this query is already labelled")
+            db.execute("INSERT INTO annotations(query_id, annotator, choice, raw, created, lease_id) "
+                       "VALUES (?,?,?,?,?,?)", (qid, who, choice, button, now, lease_id))
+            if label is None:
+                cur = db.execute("INSERT INTO labels(query_id, choice, source, annotator, raw, created) "
+                                 "VALUES (?,?,?,?,?,?)", (qid, choice, "human", who, button, now))
+                db.execute("UPDATE queries SET status='labelled' WHERE id=?", (qid,))
+                seq = cur.lastrowid
+            else:
+                seq = label[0]
+            db.execute("DELETE FROM leases WHERE query_id=?", (qid,))
+        return Submitted(qid, choice, seq, False)
+
+    def annotator_stats(self) -> dict:
+        """Per annotator: answers, skips and accuracy against the true preference; answers in the last
+        hour; agreement between two annotators of one query (skips left out)."""
+        nopref, first, second = pb.PreferenceLabel.NO_PREFERENCE, pb.PreferenceLabel.FIRST, pb.PreferenceLabel.SECOND
+        with self._lock:
+            db = self._db
+            per = {name: {"labels": n, "skipped": skipped} for name, n, skipped in db.execute(
+                "SELECT annotator, COUNT(*), SUM(choice=?) FROM annotations GROUP BY annotator", (nopref,))}
+            hour = db.execute("SELECT COUNT(*) FROM annotations WHERE created>?", (time.time() - 3600,)).fetchone()[0]
+            pairs = db.execute("SELECT a.choice, b.choice FROM annotations a JOIN annotations b ON "
+                               "a.query_id=b.query_id AND a.id<b.id WHERE a.choice!=? AND b.choice!=?",
+                               (nopref, nopref)).fetchall()
+            skipped = db.execute("SELECT COUNT(*) FROM labels WHERE choice=?", (nopref,)).fetchone()[0]
+            answers = db.execute("SELECT a.annotator, a.choice, q.payload FROM annotations a JOIN queries q ON "
+                                 "q.id=a.query_id WHERE a.choice IN (?, ?)", (first, second)).fetchall()
+        for name, choice, payload in answers:
+            truth = true_preference(payload)
+            if truth is not None:
+                d = per[name]
+                d["checked"] = d.get("checked", 0) + 1
+                d["correct"] = d.get("correct", 0) + int((choice == second) == (truth == 1.0))
+        for d in per.values():
+            d["accuracy"] = d.pop("correct", 0) / d["checked"] if d.get("checked") else None
+        return {"per_annotator": per, "labels_last_hour": hour, "skipped": skipped,
+                "agreement": sum(a == b for a, b in pairs) / len(pairs) if pairs else None,
+                "agreement_pairs": len(pairs)}
