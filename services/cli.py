@@ -126,7 +126,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from trend_core.driver import evaluate_checkpoint
+    from trend_core.evaluation import evaluate_checkpoint
     from trend_core.provenance import provenance
 
     episodes = args.episodes if args.episodes is not None else (2 if args.video else 50)

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from services.labeller.render import caption, encode_mp4
-from trend_core.driver import eval_seed, evaluate, load_policy
-from trend_core.envs import FrameRenderer, MetaWorldEnv
+from trend_core.envs import FrameRenderer, make_env
+from trend_core.evaluation import eval_seed, evaluate, load_policy
 from trend_core.provenance import provenance
 
 CAPTION_MIN_WIDTH = 160  # narrower frames get no caption: the text would cover the scene
@@ -29,7 +29,7 @@ def record_policy_video(checkpoint: str | Path, out: str | Path, episodes: int =
     env.render_height of the run's config)."""
     cfg, learner, ck = load_policy(checkpoint)
     env_seed = eval_seed(cfg) if seed is None else seed
-    env = MetaWorldEnv(cfg.env.task, env_seed, cfg.env.episode_length)
+    env = make_env(cfg.env, env_seed)
     width, height = (size, size) if size else (cfg.env.render_width, cfg.env.render_height)
     renderer = FrameRenderer(env, width, height, cfg.env.camera)
     frames: list[np.ndarray] = []

@@ -31,7 +31,7 @@ def test_oracle_learner_trains_on_the_true_reward_and_never_asks():
     for s in segs:
         lrn.add_segment(s)
     np.testing.assert_array_equal(lrn.replay.reward[:3 * H], np.concatenate([s.rewards for s in segs]))
-    assert not lrn.wants_queries() and lrn.ready_to_update()
+    assert not lrn.round_due() and lrn.ready_to_update()
     assert np.isfinite(lrn.update()["critic_loss"])
 
 
@@ -40,5 +40,5 @@ def test_learned_reward_learner_waits_for_its_first_round():
     lrn = _learner(False)
     for e in range(3):
         lrn.add_segment(_segment(rng, e))
-    assert lrn.wants_queries() and not lrn.ready_to_update()
+    assert lrn.round_due() and not lrn.ready_to_update()
     assert not np.allclose(lrn.replay.reward[:H], _segment(np.random.default_rng(0), 0).rewards)

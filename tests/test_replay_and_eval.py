@@ -11,8 +11,9 @@ import torch
 
 from services.cli import main
 from trend_core.config import load_config
-from trend_core.driver import Trainer, evaluate, evaluate_checkpoint
+from trend_core.driver import Trainer
 from trend_core.envs import MetaWorldEnv
+from trend_core.evaluation import evaluate, evaluate_checkpoint
 from trend_core.learner import TrendLearner
 from trend_core.runfolder import RunFolder
 

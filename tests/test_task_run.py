@@ -14,7 +14,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from services.cli import main
 from trend_core.config import TrendConfig
-from trend_core.driver import evaluate_checkpoint
+from trend_core.evaluation import evaluate_checkpoint
 from trend_core.provenance import PACKAGES
 from trend_core.runfolder import RunFolder, config_sections
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from trend_core.config import TrendConfig
 from trend_core.envs import MetaWorldEnv, task_spec
 
 
@@ -113,3 +114,16 @@ def collect_demos(task: str, n: int, seed: int = 10_000) -> Demos:
         if s - seed > 10 * n + 10:
             raise RuntimeError(f"scripted expert for {task} keeps failing")
     return demos
+
+
+def load_demos(cfg: TrendConfig) -> Demos | None:
+    """The run's demos: ``demos.path`` when set, else recorded now from the scripted expert."""
+    n = cfg.num_demos
+    if n == 0:
+        return None
+    if cfg.demos.path:
+        d = Demos.load(cfg.demos.path, cfg.env.task)
+        if len(d) < n:
+            raise ValueError(f"demo file {cfg.demos.path} holds {len(d)} demos, config asks for {n}")
+        return d.take(n)
+    return collect_demos(cfg.env.task, n, cfg.demos.seed)

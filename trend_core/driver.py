@@ -14,98 +14,14 @@ import numpy as np
 import torch
 
 from trend_core.config import TrendConfig
-from trend_core.demos import Demos, collect_demos
-from trend_core.envs import FrameRenderer, MetaWorldEnv, task_spec
+from trend_core.demos import load_demos
+from trend_core.envs import make_env, task_spec
+from trend_core.evaluation import EvalClip, evaluate, scheduled_eval_env, summary
 from trend_core.learner import TrendLearner, resolve_device
-from trend_core.runfolder import RunFolder, config_sections
+from trend_core.runfolder import RunFolder
 from trend_core.sac import as_floats
 from trend_core.segments import SegmentRecorder
 from trend_core.teacher import ScriptedTeacher
-
-
-def load_demos(cfg: TrendConfig) -> Demos | None:
-    n = cfg.num_demos
-    if n == 0:
-        return None
-    if cfg.demos.path:
-        d = Demos.load(cfg.demos.path, cfg.env.task)
-        if len(d) < n:
-            raise ValueError(f"demo file {cfg.demos.path} holds {len(d)} demos, config asks for {n}")
-        return d.take(n)
-    return collect_demos(cfg.env.task, n, cfg.demos.seed)
-
-
-def evaluate(learner: TrendLearner, env: MetaWorldEnv, episodes: int,
-             on_step: Callable[[int, float, bool], None] | None = None) -> dict[str, float]:
-    """Deterministic policy; success of an episode = max of info['success'] over its steps.
-    ``on_step(episode, return so far, success so far)`` is called after reset and after every step
-    (the video recorders render the env's state there)."""
-    succ, rets = [], []
-    for ep in range(episodes):
-        obs, done, ok, ret = env.reset(), False, False, 0.0
-        if on_step is not None:
-            on_step(ep, ret, ok)
-        while not done:
-            obs, r, s, done = env.step(learner.act(obs, deterministic=True))
-            ok |= s
-            ret += r
-            if on_step is not None:
-                on_step(ep, ret, ok)
-        succ.append(float(ok))
-        rets.append(ret)
-    return {"success_rate": float(np.mean(succ)), "mean_return": float(np.mean(rets)),
-            "successes": [bool(x) for x in succ], "returns": [float(r) for r in rets]}
-
-
-def load_policy(path: str | Path) -> tuple[TrendConfig, TrendLearner, dict]:
-    """A checkpoint's config and policy (from `trend train` or the learner service), on the CPU."""
-    ck = RunFolder.load_checkpoint(Path(path))
-    # Service checkpoints carry their own sections (bus, http, ...) and may carry provenance; the
-    # policy needs only the core's.
-    cfg = TrendConfig.model_validate(config_sections(ck["config"], TrendConfig))
-    spec = task_spec(cfg.env.task)
-    learner = TrendLearner(cfg, spec.obs_dim, spec.act_dim, None, torch.device("cpu"))
-    learner.sac.load_state_dict(ck["learner"]["sac"])
-    return cfg, learner, ck
-
-
-def evaluate_checkpoint(path: str | Path, episodes: int, seed: int | None = None) -> dict[str, float]:
-    """Re-evaluate a checkpoint's policy (from `trend train` or the learner service) on ``episodes``
-    fresh episodes. The default env seed (run seed + 2,000,003) is one neither training nor the run's
-    scheduled evaluations used, so the figure is an independent estimate of the final success."""
-    cfg, learner, ck = load_policy(path)
-    env_seed = eval_seed(cfg) if seed is None else seed
-    env = MetaWorldEnv(cfg.env.task, env_seed, cfg.env.episode_length)
-    try:
-        res = evaluate(learner, env, episodes)
-    finally:
-        env.close()
-    return {"checkpoint": str(path), "task": cfg.env.task, "env_steps": int(ck["learner"]["counters"]["env_steps"]),
-            "episodes": episodes, "env_seed": env_seed, **res}
-
-
-def eval_seed(cfg: TrendConfig) -> int:
-    return cfg.train.seed + 2_000_003
-
-
-class EvalClip:
-    """Frames of the first episode of an evaluation (``train.eval_video``), from the task's camera."""
-
-    def __init__(self, env: MetaWorldEnv, cfg: TrendConfig):
-        size = cfg.train.eval_video_size
-        self.renderer = FrameRenderer(env, size, size, cfg.env.camera)
-        self.frames: list[np.ndarray] = []
-
-    def __call__(self, episode: int, ret: float, ok: bool) -> None:
-        if episode == 0:
-            self.frames.append(self.renderer.render())
-
-    def take(self) -> np.ndarray:
-        frames, self.frames = np.stack(self.frames), []
-        return frames
-
-    def close(self) -> None:
-        self.renderer.close()
 
 
 def reward_round(learner: TrendLearner, teacher: ScriptedTeacher) -> dict[str, float]:
@@ -118,10 +34,7 @@ def reward_round(learner: TrendLearner, teacher: ScriptedTeacher) -> dict[str, f
     stats = learner.train_reward()
     decided = (lab.y >= 0) & (lab.y_true != 0.5)
     return {"queries": len(queries), "label_noise": float((lab.y[decided] != lab.y_true[decided]).mean()),
-            "reward_epochs": stats.epochs, "reward_acc": stats.train_acc, "reward_loss": stats.loss,
-            "selected_frac": stats.selected_frac, "clean_ratio": stats.clean_ratio,
-            "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
-            "labels_total": len(learner.prefs), **learner.reward_quality()}
+            **learner.round_record(stats)}
 
 
 class Trainer:
@@ -132,16 +45,15 @@ class Trainer:
         if cfg.train.torch_threads:
             torch.set_num_threads(cfg.train.torch_threads)
         t = cfg.train
-        self.env = MetaWorldEnv(cfg.env.task, t.seed, cfg.env.episode_length)
-        self.eval_env = MetaWorldEnv(cfg.env.task, t.seed + 1_000_003, cfg.env.episode_length)
-        self.learner = TrendLearner(cfg, self.env.obs_dim, self.env.act_dim, load_demos(cfg),
-                                    resolve_device(t.device))
+        self.env = make_env(cfg.env, t.seed)
+        self.eval_env = scheduled_eval_env(cfg)
+        spec = task_spec(cfg.env.task)
+        self.learner = TrendLearner(cfg, spec.obs_dim, spec.act_dim, load_demos(cfg), resolve_device(t.device))
         self.teacher = ScriptedTeacher(cfg.teacher, np.random.default_rng([cfg.teacher.seed, t.seed]))
         self.rng = np.random.default_rng([t.seed, 17])
         self.episode = 0
         self.next_eval_at = 0
         self.next_ckpt_at = t.checkpoint_every
-        self.update_credit = 0.0
         self.last_update: dict[str, torch.Tensor] = {}
         random_seed = t.seed_actions == "random" or (t.seed_actions == "auto" and self.learner.demos is None)
         self.random_seed_actions = random_seed
@@ -151,7 +63,7 @@ class Trainer:
     def state_dict(self) -> dict:
         return {"learner": self.learner.state_dict(), "teacher": self.teacher.state_dict(),
                 "driver": {"episode": self.episode, "next_eval_at": self.next_eval_at,
-                           "next_ckpt_at": self.next_ckpt_at, "update_credit": self.update_credit,
+                           "next_ckpt_at": self.next_ckpt_at,
                            "rng": self.rng.bit_generator.state, "env_rng": self.env.rng_state(),
                            "eval_env_rng": self.eval_env.rng_state()},
                 "config": self.cfg.model_dump()}
@@ -161,7 +73,8 @@ class Trainer:
         self.teacher.load_state_dict(s["teacher"])
         d = s["driver"]
         self.episode, self.next_eval_at, self.next_ckpt_at = d["episode"], d["next_eval_at"], d["next_ckpt_at"]
-        self.update_credit = d["update_credit"]
+        if "update_credit" in d:  # a checkpoint from before the learner kept the update ledger
+            self.learner.update_credit = d["update_credit"]
         self.rng.bit_generator.state = d["rng"]
         self.env.set_rng_state(d["env_rng"])
         self.eval_env.set_rng_state(d["eval_env_rng"])
@@ -197,25 +110,21 @@ class Trainer:
             ep_ret += r
             ep_succ |= s
             rec.record(action, obs, r, s)
-            if lrn.ready_to_update():
-                self.update_credit += cfg.sac.updates_per_step
-                while self.update_credit >= 1.0:
-                    self.last_update = lrn.update()
-                    self.update_credit -= 1.0
+            lrn.steps_taken(1)
+            while lrn.updates_owed():
+                self.last_update = lrn.owed_update()
             if rec.full or done:
                 lrn.add_segment(rec.emit("local", self.episode, lrn.policy_version))
                 rec.start(obs, t0=t)
-                # No round at the very end: its labels could no longer change the policy.
-                if lrn.wants_queries() and lrn.env_steps < self.cfg.train.total_steps:
-                    self.run.log("reward", env_steps=lrn.env_steps, round=lrn.reward_rounds,
+                if lrn.round_due():  # asked, labelled and trained at once: a lockstep round
+                    self.run.log("reward", env_steps=lrn.env_steps, asked_at=lrn.env_steps, round=lrn.reward_rounds,
                                  **reward_round(lrn, self.teacher))
         self.episode += 1
         # action_sum fingerprints the episode's actions: equal runs give equal sums.
         return {"episode_return": ep_ret, "episode_success": float(ep_succ), "action_sum": act_sum}
 
     def evaluate(self) -> dict[str, float]:
-        res = evaluate(self.learner, self.eval_env, self.cfg.train.eval_episodes, self.clip)
-        res = {k: v for k, v in res.items() if k not in ("successes", "returns")}  # the per-episode lists
+        res = summary(evaluate(self.learner, self.eval_env, self.cfg.train.eval_episodes, self.clip))
         self.run.log("eval", env_steps=self.learner.env_steps, **res)
         if self.clip is not None:
             self.run.video("eval/video", self.clip.take(), self.learner.env_steps, self.cfg.train.eval_video_fps)
@@ -237,7 +146,8 @@ class Trainer:
         if not cfg.train.online:
             last_eval = self.evaluate()
             total = 0
-        while lrn.env_steps < total:
+        lrn.total_steps = total
+        while not lrn.done():
             last_eval = self._scheduled_eval() or last_eval
             before = lrn.env_steps
             ep = self.run_episode(on_step)

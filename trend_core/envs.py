@@ -94,6 +94,12 @@ class MetaWorldEnv:
         self._gym.close()
 
 
+def make_env(env_cfg, seed: int) -> MetaWorldEnv:
+    """Every env the project steps for a run (training, actors, evaluation, videos), from the run's
+    ``[env]`` section (an ``EnvConfig``), so none is built with other settings by accident."""
+    return MetaWorldEnv(env_cfg.task, seed, env_cfg.episode_length)
+
+
 @dataclass
 class PhysicsStep:
     qpos: np.ndarray

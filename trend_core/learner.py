@@ -1,13 +1,17 @@
 """The TREND learning object: segments in, queries out, labels in; trains reward and policy.
 
 This is the one object both the in-process driver (``trend train``) and the learner service
-feed. It holds no env, no network and no thread. Order of work over a run:
+feed, and it owns the schedule both follow. It holds no env, no network and no thread. Order of
+work over a run:
 
     BC pretraining on the demos (replaces PEBBLE's unsupervised phase)
     repeat: add_segment(...)                       # actors' data, rewards from r_hat
-            every num_interact env steps: make_queries() -> labels -> add_labels() -> train_reward()
-                                          (train_reward relabels the whole replay buffer)
-            update()                               # SAC + lambda_BC * BC, alpha(t) demo share
+            steps_taken(n)                         # the update ratio: n env steps earn n * ratio updates
+            if round_due(): make_queries() -> labels -> add_labels() -> train_reward()
+                            (the next round is due num_interact steps after this one was asked;
+                             train_reward relabels the whole replay buffer; round_record() its metrics)
+            while updates_owed(): owed_update()    # SAC + lambda_BC * BC, alpha(t) demo share
+    until done(): then the final policy is evaluated
 """
 
 from __future__ import annotations
@@ -71,11 +75,18 @@ class TrendLearner:
             reward = t["reward"] if cfg.train.oracle_reward else np.zeros(len(t["obs"]), np.float32)
             self.expert.add_batch(t["obs"], t["act"], t["next_obs"], reward, t["terminal"])
         self.env_steps = 0
+        self.total_steps = cfg.train.total_steps  # the run's end (a service may be told another)
         self.reward_rounds = 0
         self.feedback_used = 0  # queries answered with a usable label
         self.queries_asked = 0
         self.next_query_id = 0
         self.next_round_at = cfg.sac.seed_steps  # first reward round when seed steps are done
+        # The update ratio's ledger: env steps taken once learning has started earn updates_per_step
+        # SAC updates each. Learning starts at the segment boundary where the first round is asked
+        # (the oracle: where the seed steps are done), so steps taken while that round's labels come
+        # are owed too, and paid once the first reward is trained.
+        self.learning_from: int | None = None
+        self.update_credit = 0.0
         self.pending: dict[int, Query] = {}
         self.late: dict[int, Query] = {}  # abandoned by a round's timeout, still welcome
         self.policy_version = 0
@@ -113,9 +124,13 @@ class TrendLearner:
     def feedback_left(self) -> int:
         return self.cfg.reward.max_feedback - self.queries_asked
 
-    def wants_queries(self) -> bool:
+    def round_due(self, while_pending: bool = False) -> bool:
+        """A reward round is due now. Never at the very last step: its labels could no longer change
+        the policy. ``while_pending``: an asynchronous round does not wait for the last one's labels
+        (the caller abandons them first; they stay welcome)."""
         return (not self.cfg.train.oracle_reward and self.env_steps >= self.next_round_at
-                and self.feedback_left() > 0 and len(self.pool) >= 2 and not self.pending)
+                and self.env_steps < self.total_steps and self.feedback_left() > 0 and len(self.pool) >= 2
+                and (while_pending or not self.pending))
 
     def make_queries(self) -> list[Query]:
         """Pairs to label this round (uniform the first round, disagreement afterwards)."""
@@ -131,6 +146,10 @@ class TrendLearner:
             self.pending[q.query_id] = q
             out.append(q)
         self.queries_asked += len(out)
+        # The next round is counted from the step this one was asked at, however long its labels take.
+        self.next_round_at = self.env_steps + rc.num_interact
+        if self.learning_from is None:
+            self.learning_from = self.env_steps
         return out
 
     def add_labels(self, labels: dict[int, float]) -> int:
@@ -185,7 +204,6 @@ class TrendLearner:
         """One reward round on every label so far, then relabel replay (and demos) with r_hat."""
         stats = self.reward_trainer.train_round(self.prefs)
         self.reward_rounds += 1
-        self.next_round_at = self.env_steps + self.cfg.reward.num_interact
         self.replay.relabel(self.reward_of)
         if self.cfg.reward.normalize == "std" and len(self.replay):
             r = self.replay.reward[: len(self.replay)]
@@ -214,9 +232,12 @@ class TrendLearner:
         acc, corr = ranking_agreement(true, pred.sum(1))
         return {"reward_true_pair_acc": acc, "reward_true_corr": corr, "reward_std": step_std}
 
-    def skip_round(self) -> None:
-        """No labels arrived this round: try again after the next interval."""
-        self.next_round_at = self.env_steps + self.cfg.reward.num_interact
+    def round_record(self, stats: RoundStats) -> dict[str, float]:
+        """The metrics every reward round logs, in `trend train` and in the learner service alike."""
+        return {"reward_epochs": stats.epochs, "reward_acc": stats.train_acc, "reward_loss": stats.loss,
+                "selected_frac": stats.selected_frac, "clean_ratio": stats.clean_ratio,
+                "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
+                "labels_total": len(self.prefs), **self.reward_quality()}
 
     # ---- policy --------------------------------------------------------------------------
     def pretrain_bc(self, progress=None) -> list[float]:
@@ -234,6 +255,31 @@ class TrendLearner:
     def ready_to_update(self) -> bool:
         has_reward = self.reward_rounds > 0 or self.cfg.train.oracle_reward
         return self.env_steps >= self.cfg.sac.seed_steps and has_reward and len(self.replay) > 0
+
+    def steps_taken(self, n: int = 1) -> None:
+        """``n`` env steps were taken (by the driver's env or the actors): once learning has started
+        each earns updates_per_step SAC updates. Added one step at a time, so a fractional ratio
+        accumulates the same way however the steps arrive."""
+        if self.learning_from is None and self.cfg.train.oracle_reward and self.env_steps >= self.cfg.sac.seed_steps:
+            self.learning_from = self.env_steps
+        if self.learning_from is None:
+            return
+        ratio = self.cfg.sac.updates_per_step
+        for _ in range(n):
+            self.update_credit += ratio
+
+    def updates_owed(self) -> int:
+        """SAC updates owed to the steps taken so far (0 until there is a reward to learn from)."""
+        return int(self.update_credit) if self.ready_to_update() and self.update_credit >= 1.0 else 0
+
+    def owed_update(self) -> dict[str, torch.Tensor]:
+        """One update the schedule owes (see ``updates_owed``)."""
+        self.update_credit -= 1.0
+        return self.update()
+
+    def done(self) -> bool:
+        """The run's env steps are in and every update they earned is made."""
+        return self.env_steps >= self.total_steps and self.updates_owed() == 0
 
     def alpha_demo(self) -> float:
         bc = self.cfg.bc
@@ -287,7 +333,7 @@ class TrendLearner:
             "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
             "counters": {k: getattr(self, k) for k in (
                 "env_steps", "reward_rounds", "feedback_used", "queries_asked", "next_query_id",
-                "next_round_at", "policy_version")},
+                "next_round_at", "policy_version", "learning_from", "update_credit")},
             "reward_norm": self.reward_norm,
             "pending": dict(self.pending), "late": dict(self.late), "labels_seen": sorted(self.labels_seen),
         }

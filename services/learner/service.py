@@ -24,7 +24,7 @@ from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
 from services.learner.recovery import LabelFetcher, Recovery
-from trend_core.driver import load_demos
+from trend_core.demos import load_demos
 from trend_core.envs import task_spec
 from trend_core.learner import TrendLearner, resolve_device
 from trend_core.runfolder import RunFolder, write_json_atomic
@@ -311,7 +311,7 @@ class LearnerService:
                 break
 
     def _round_due(self) -> bool:
-        return (self.round_deadline is None and self.learner.wants_queries() and bool(self.labellers)
+        return (self.round_deadline is None and self.learner.round_due() and bool(self.labellers)
                 and time.time() >= self.round_retry_at)
 
     def _drain_labels(self) -> None:
