@@ -64,11 +64,14 @@ class LearnerServiceConfig(_Section):
 
 
 class VlmConfig(_Section):
-    backend: Literal["google-genai", "google-generativeai"] = "google-genai"
-    # Required in vlm mode: a current Gemini model (the paper's gemini-1.5-flash is shut down).
+    # Gemini through either Google SDK, or "openai": any OpenAI-compatible server (vLLM, Ollama, OpenAI).
+    backend: Literal["google-genai", "google-generativeai", "openai"] = "google-genai"
+    # Required in vlm mode: a current model (the paper's gemini-1.5-flash is shut down).
     model: str | None = None
-    base_url: str | None = None  # None: Google's endpoint; tests point it at a local fake server
-    api_key_env: str = "GEMINI_API_KEY"  # or a Docker secret file named by $GEMINI_API_KEY_FILE
+    # None: the SDK's own endpoint (Google's, OpenAI's); e.g. http://localhost:8000/v1 for vLLM
+    base_url: str | None = None
+    # The key's variable; None: GEMINI_API_KEY, or OPENAI_API_KEY for "openai". Or a file named by $<it>_FILE.
+    api_key_env: str | None = None
     temperature: float = Field(0.0, ge=0, le=2)
     timeout_s: float = Field(60.0, gt=0)
     max_concurrency: int = Field(4, ge=1, le=64)
@@ -123,7 +126,8 @@ class ServiceConfig(TrendConfig):
     @model_validator(mode="after")
     def _vlm_needs_a_model(self) -> ServiceConfig:
         if self.labeller.mode == "vlm" and not self.labeller.vlm.model:
-            raise ValueError("labeller.vlm.model must name a Gemini model in vlm mode (e.g. gemini-2.5-flash)")
+            raise ValueError("labeller.vlm.model must name a model in vlm mode (e.g. gemini-2.5-flash, or "
+                             "the model an OpenAI-compatible server serves)")
         return self
 
 

@@ -1,4 +1,5 @@
-"""The VLM labeller: Gemini preferences following RL-VLM-F's two-stage prompting.
+"""The VLM labeller: a VLM's preferences following RL-VLM-F's two-stage prompting (Gemini through
+either Google SDK, or any OpenAI-compatible chat-completions server: vlm_openai.py).
 
 Stage 1 shows both images (picture 1 = sigma_0, picture 2 = sigma_1) and asks for a description
 of each and of their difference with respect to the task goal; stage 2 asks for one answer:
@@ -24,7 +25,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from services.labeller.base import LabelError
 from services.labeller.render import SegmentRenderer, crop_resize, png_bytes
+from services.labeller.vlm_openai import OpenAIBackend  # the SDK itself is imported when chosen
 from trend_core.envs import task_spec
 
 log = logging.getLogger("trend.vlm")
@@ -32,13 +35,9 @@ PROMPTS = Path(__file__).parent / "prompts"
 _ANSWER = re.compile(r"^\s*(-1|0|1)\s*$")
 
 
-class VlmError(Exception):
+class VlmError(LabelError):
     """A request that did not produce an answer. ``kind``: rate_limited | server | timeout | client |
     circuit_open | parse; ``detail``: what went wrong, in the exception's own words (for the audit log)."""
-
-    def __init__(self, kind: str, detail: str = "", status: int | None = None):
-        super().__init__(f"{kind}: {detail}")
-        self.kind, self.detail, self.status = kind, detail, status
 
 
 _KEY_IN_URL = re.compile(r"(key=)[^&\s'\"]+", re.IGNORECASE)
@@ -62,6 +61,13 @@ def load_prompts(version: str) -> dict[str, str]:
     if not d.is_dir():
         raise ValueError(f"no prompt version {version!r} in {PROMPTS}")
     return {p.stem: p.read_text() for p in d.glob("*.txt")}
+
+
+def key_sources(vc) -> tuple[str, str]:
+    """The environment variable holding the key and the one naming a key file (a Docker secret):
+    ``labeller.vlm.api_key_env`` and ``<it>_FILE``; by default GEMINI_API_KEY or OPENAI_API_KEY."""
+    env_var = vc.api_key_env or ("OPENAI_API_KEY" if vc.backend == "openai" else "GEMINI_API_KEY")
+    return env_var, f"{env_var}_FILE"
 
 
 def read_api_key(env_var: str, file_var: str = "GEMINI_API_KEY_FILE") -> str | None:
@@ -149,7 +155,7 @@ class GenerativeaiBackend:
         return resp.text or ""
 
 
-BACKENDS = {"google-genai": GenaiBackend, "google-generativeai": GenerativeaiBackend}
+BACKENDS = {"google-genai": GenaiBackend, "google-generativeai": GenerativeaiBackend, "openai": OpenAIBackend}
 
 
 # ---- reliability ------------------------------------------------------------------------------
