@@ -197,6 +197,18 @@ def cmd_tasks(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_labels(args: argparse.Namespace) -> int:
+    from services.labeller.dataset import export_labels, import_labels
+
+    if args.labels_command == "export":
+        meta = export_labels(args.run, args.out, args.db)
+        print(json.dumps({"out": args.out, "sidecar": args.out + ".json", "rows": meta["rows"],
+                          "sources": meta["sources"]}))
+    else:
+        print(json.dumps(import_labels(args.file, args.run_dir, args.db)))
+    return 0
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from services.plot import plot_runs
 
@@ -277,6 +289,18 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", default="plot.png")
     pl.add_argument("--group-by", default="run", help="config key that names a curve (run, reward.selector, ...)")
     pl.set_defaults(func=cmd_plot)
+
+    lb = sub.add_parser("labels", help="a run's labels as a Parquet dataset: export, or import into a new run")
+    lsub = lb.add_subparsers(dest="labels_command", required=True)
+    ex = lsub.add_parser("export", help="every stored query with its labels -> Parquet + a JSON sidecar")
+    ex.add_argument("run", help="run folder (its labeller/labels.sqlite3 and config.json)")
+    ex.add_argument("--out", required=True, help="output .parquet (the sidecar is OUT.json)")
+    ex.add_argument("--db", help="labeller store (default RUN/labeller/labels.sqlite3)")
+    im = lsub.add_parser("import", help="seed a new run's labeller store with an exported file")
+    im.add_argument("file", help="a .parquet written by trend labels export")
+    im.add_argument("--run-dir", required=True, help="the new run's folder")
+    im.add_argument("--db", help="labeller store (default RUN_DIR/labeller/labels.sqlite3)")
+    lb.set_defaults(func=cmd_labels)
 
     d = sub.add_parser("demos", help="record expert demonstrations with Meta-World's scripted policy")
     d.add_argument("--task", default="button-press-v3", help="any task of `trend tasks`")

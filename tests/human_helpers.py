@@ -150,10 +150,10 @@ def true_returns(query: pb.PreferenceQuery) -> tuple[float, float]:
 class LabellerProcess:
     """A labeller of any mode as its own process (run "h", Button-Press), listening for a FakeLearner."""
 
-    def __init__(self, run_dir: Path, env: dict[str, str]):
+    def __init__(self, run_dir: Path, env: dict[str, str], run: str = "h"):
         self.run_dir = run_dir
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.env = dict(os.environ, MUJOCO_GL="egl", TREND_RUN="h", TREND_BUS__LISTEN=json.dumps([self.endpoint]),
+        self.env = dict(os.environ, MUJOCO_GL="egl", TREND_RUN=run, TREND_BUS__LISTEN=json.dumps([self.endpoint]),
                         **env)
         self.proc = None
 

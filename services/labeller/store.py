@@ -47,6 +47,10 @@ CREATE TABLE IF NOT EXISTS leases (
     expires   REAL NOT NULL,
     lease_id  TEXT                      -- names this presentation; a submission must quote it
 );
+CREATE TABLE IF NOT EXISTS imports (      -- runs whose labels were imported (trend labels import)
+    run        TEXT PRIMARY KEY,
+    provenance TEXT                      -- that run's provenance, JSON, as the file carried it
+);
 CREATE TABLE IF NOT EXISTS annotations (   -- every human answer, second opinions included
     id        INTEGER PRIMARY KEY AUTOINCREMENT,
     query_id  INTEGER NOT NULL REFERENCES queries(id),
@@ -421,3 +425,50 @@ class LabelStore:
         return {"per_annotator": per, "labels_last_hour": hour, "skipped": skipped,
                 "agreement": sum(a == b for a, b in pairs) / len(pairs) if pairs else None,
                 "agreement_pairs": len(pairs)}
+
+    # ---- export / import (services/labeller/dataset.py) ----
+    def export_rows(self) -> list[dict]:
+        """Every stored query in id order, with its label and its annotations."""
+        with self._lock:
+            db = self._db
+            queries = db.execute("SELECT id, payload, status, attempts, error FROM queries ORDER BY id").fetchall()
+            labels = {r[0]: r[1:] for r in db.execute(
+                "SELECT query_id, seq, choice, source, annotator, raw, created FROM labels")}
+            notes: dict[int, list[dict]] = {}
+            for qid, choice, who, raw, created, lease in db.execute(
+                    "SELECT query_id, choice, annotator, raw, created, lease_id FROM annotations ORDER BY id"):
+                notes.setdefault(qid, []).append({"choice": choice, "source": "human", "annotator": who, "raw": raw,
+                                                  "created": created, "lease_id": lease})
+        out = []
+        for qid, payload, status, attempts, error in queries:
+            lab = labels.get(qid)
+            out.append({"payload": payload, "status": status, "attempts": attempts, "error": error,
+                        "label": None if lab is None else dict(zip(("seq", "choice", "source", "annotator", "raw",
+                                                                     "created"), lab, strict=True)),
+                        "annotations": notes.get(qid, [])})
+        return out
+
+    def imported_provenance(self) -> dict[str, str | None]:
+        with self._lock:
+            return dict(self._db.execute("SELECT run, provenance FROM imports").fetchall())
+
+    def import_rows(self, rows: list[dict]) -> None:
+        """Seed an empty store (a new run) with exported rows; one transaction, all or nothing."""
+        now = time.time()
+        with self.transaction() as db:
+            if db.execute("SELECT COUNT(*) FROM queries").fetchone()[0]:
+                raise ValueError(f"{self.path} already holds queries: import seeds a new run's store only")
+            for r in rows:
+                db.execute("INSERT INTO queries(id, task, round, payload, created, status, error, attempts) "
+                           "VALUES (?,?,?,?,?,?,?,?)", (r["query_id"], r["task"], r["round"], r["payload"], now,
+                                                       r["status"], r["error"], r["attempts"]))
+                lab = r["label"]
+                if lab is not None:
+                    db.execute("INSERT INTO labels(seq, query_id, choice, source, annotator, raw, created) "
+                               "VALUES (?,?,?,?,?,?,?)", (lab["seq"], r["query_id"], lab["choice"], lab["source"],
+                                                          lab["annotator"], lab["raw"], lab["created"]))
+                for a in r["annotations"]:
+                    db.execute("INSERT INTO annotations(query_id, annotator, choice, raw, created, lease_id) "
+                               "VALUES (?,?,?,?,?,?)", (r["query_id"], a["annotator"], a["choice"], a["raw"],
+                                                        a["created"], a["lease_id"]))
+                db.execute("INSERT OR IGNORE INTO imports(run, provenance) VALUES (?,?)", (r["run"], r["provenance"]))
