@@ -57,7 +57,14 @@ class ActorConfig(_Section):
 
 class LearnerServiceConfig(_Section):
     publish_every: int = Field(100, ge=1)  # publish weights every K updates
-    label_timeout_s: float = Field(120.0, gt=0)  # a reward round gives up on missing labels after this
+    # Reward rounds: "sync" pauses SAC updates (and so the actors) until a round's labels are in or
+    # label_timeout_s passed, lockstep with `trend train`; "async" never waits: labels are trained on
+    # as they come (retrain_labels new ones, or the oldest untrained one retrain_after_s old). auto:
+    # sync for the scripted labeller, async for vlm and human.
+    rounds: Literal["auto", "sync", "async"] = "auto"
+    label_timeout_s: float = Field(120.0, gt=0)  # a sync round gives up on missing labels after this
+    retrain_labels: int = Field(50, ge=1)  # async: retrain the reward once this many new labels are in
+    retrain_after_s: float = Field(300.0, gt=0)  # async: or once the oldest untrained label is this old
     checkpoint_every_s: float = Field(120.0, gt=0)
     credit_slack: int = Field(500, ge=0)  # env steps actors may run ahead of the update ratio
     status_every_s: float = Field(1.0, gt=0)

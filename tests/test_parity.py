@@ -13,6 +13,7 @@ from trend_core.runfolder import RunFolder
 
 pytestmark = pytest.mark.slow
 STEPS = 1500
+RETURN_TOLERANCE = 0.35
 
 
 def test_trend_up_with_one_lockstep_actor_matches_trend_train(tmp_path):
@@ -28,25 +29,30 @@ def test_trend_up_with_one_lockstep_actor_matches_trend_train(tmp_path):
     summary = tr.train()
     tr.close()
 
-    # The schedule is the same: one update per env step after the seed steps, rounds every
-    # num_interact steps with reward_batch queries each.
+    # The schedule is the same (TrendLearner's, in both): one update per env step after the seed
+    # steps, a round every num_interact steps counted from the step the last one was asked at, with
+    # reward_batch queries each, none at the very last step.
     assert up["env_steps"] == summary["env_steps"] == STEPS
     assert up["updates"] == summary["updates"] == STEPS - cfg.sac.seed_steps
     assert up["labels"] == summary["labels"]
-    # Round by round, each trained on as many labels. (The env step a round is asked at is not
-    # compared: the service asks one segment later whenever the actor used its credit slack before
-    # the round opened or while its labels came, and the next round is due num_interact steps after
-    # a round closes — a drift of up to credit_slack a round, in trend_core's schedule; reported.)
     rounds_up, rounds_train = metrics(la.run_dir, "reward"), RunFolder(tmp_path / "train").read_metrics("reward")
+    asked_train = [r["asked_at"] for r in rounds_train]
+    assert asked_train == list(range(cfg.sac.seed_steps, STEPS, cfg.reward.num_interact))
+    assert [r["asked_at"] for r in rounds_up] == asked_train
     assert [r["labels_total"] for r in rounds_up] == [r["labels_total"] for r in rounds_train]
+    # Both evaluate the final policy, on the same env seed and episode count.
+    final_up = [e for e in metrics(la.run_dir, "eval") if e.get("final")]
+    assert [e["env_steps"] for e in final_up] == [STEPS]
+    assert final_up[0]["episodes"] == cfg.train.eval_episodes
+    assert RunFolder(tmp_path / "train").read_metrics("eval")[-1]["env_steps"] == STEPS
+    assert up["success_rate"] == final_up[0]["success_rate"]
     # Results agree within the spread of one seed: rollouts differ (the actor samples with its own
-    # generator), so compare mean true episode return and reward-model fit, not exact numbers. Measured
-    # over eight runs of the services against the (deterministic) reference: returns 15-18% apart, once
-    # 33%; mean reward accuracy 0.013-0.078 apart. Neither bound can be tighter than that spread.
+    # generator), so compare mean true episode return and reward-model fit, not exact numbers.
     ret_up = np.mean([r["episode_return"] for r in metrics(la.run_dir, "train")])
     ret_train = np.mean([r["episode_return"] for r in RunFolder(tmp_path / "train").read_metrics("train")])
-    assert abs(ret_up - ret_train) / max(ret_train, 1e-6) < 0.35, (ret_up, ret_train)
     acc_up = np.mean([r["reward_acc"] for r in rounds_up])
     acc_train = np.mean([r["reward_acc"] for r in rounds_train])
+    print(f"parity: return up {ret_up:.1f} vs train {ret_train:.1f} ({abs(ret_up - ret_train) / ret_train:.1%}); "
+          f"reward acc {acc_up:.3f} vs {acc_train:.3f}")
+    assert abs(ret_up - ret_train) / max(ret_train, 1e-6) < RETURN_TOLERANCE, (ret_up, ret_train)
     assert abs(acc_up - acc_train) < 0.10, (acc_up, acc_train)
-    print(f"parity: return up {ret_up:.1f} vs train {ret_train:.1f}; reward acc {acc_up:.3f} vs {acc_train:.3f}")

@@ -200,6 +200,10 @@ class TrendLearner:
         self.pending.clear()
         return n
 
+    def retry_round(self) -> None:
+        """A round brought no label at all: ask again now rather than num_interact steps on."""
+        self.next_round_at = self.env_steps
+
     def train_reward(self) -> RoundStats:
         """One reward round on every label so far, then relabel replay (and demos) with r_hat."""
         stats = self.reward_trainer.train_round(self.prefs)
@@ -353,3 +357,5 @@ class TrendLearner:
         self.late = dict(s["late"])
         self.labels_seen = set(s["labels_seen"])
         self.reward_norm = tuple(s.get("reward_norm", (0.0, 1.0)))
+        if self.learning_from is None and self.reward_rounds > 0:  # a checkpoint from before the ledger
+            self.learning_from = self.env_steps

@@ -1,11 +1,13 @@
 """The learner service: a thin shell that feeds one ``trend_core`` TrendLearner from the bus.
 
 Loop (single thread; Zenoh callbacks only enqueue):
-  drain segments -> learner.add_segment          drain labels -> learner.add_labels
-  reward round: publish queries, collect labels until all arrive or the timeout, then train
-  SAC updates while updates < ratio * (env steps beyond the seed steps)
-  publish weights every ``publish_every`` updates; publish env-step credits (rate limiter)
-  checkpoint periodically and on shutdown; status file and metrics in the run folder
+  drain segments -> learner.steps_taken, add_segment     drain labels -> learner.add_labels
+  reward round when learner.round_due(): publish queries; the round waiter (rounds.py) says when to
+  train: sync (scripted) when all labels are in or the timeout, async (vlm, human) as labels come
+  SAC updates while learner.updates_owed() (the same schedule `trend train` follows)
+  publish weights every ``publish_every`` updates; env-step credits (credits.py, the rate limiter)
+  checkpoint periodically and on shutdown; status file and metrics in the run folder; at the end the
+  final policy is evaluated here, on the env `trend train` evaluates on
 """
 
 from __future__ import annotations
@@ -16,16 +18,18 @@ import signal
 import time
 from pathlib import Path
 
-import numpy as np
-
 from services.bus import trend_pb2 as pb
 from services.bus.codec import NO_PREFERENCE, BadMessage, DropCounter, decode_segment, encode_segment, label_to_y, parse
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
+from services.learner.credits import CreditLimiter
+from services.learner.evals import EvalAggregator
 from services.learner.recovery import LabelFetcher, Recovery
+from services.learner.rounds import RoundMode, RoundWaiter
 from trend_core.demos import load_demos
 from trend_core.envs import task_spec
+from trend_core.evaluation import evaluate, scheduled_eval_env, summary
 from trend_core.learner import TrendLearner, resolve_device
 from trend_core.runfolder import RunFolder, write_json_atomic
 from trend_core.sac import as_floats
@@ -44,6 +48,14 @@ class LearnerService:
         spec = task_spec(cfg.env.task)  # MetaWorldEnv checks its spaces against these sizes
         self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
         self.learner = TrendLearner(cfg, self.obs_dim, self.act_dim, load_demos(cfg), resolve_device(cfg.train.device))
+        self.learner.total_steps = self.total_steps
+        lc = cfg.learner
+        self.limiter = CreditLimiter(cfg.sac.seed_steps, cfg.sac.updates_per_step, lc.credit_slack, self.total_steps,
+                                     cfg.reward.segment_length)
+        self.waiter = RoundWaiter(round_mode(cfg), lc.label_timeout_s, lc.retrain_labels, lc.retrain_after_s)
+        self.evals = EvalAggregator(cfg.train.eval_episodes)
+        self.last_eval: dict = {}
+        self.last_info: dict = {}
         self.drops = DropCounter()
         self.received: dict[str, int] = {}  # env steps from each actor's current incarnation
         self.last_seq: dict[str, int] = {}
@@ -58,11 +70,8 @@ class LearnerService:
         self.recovery = Recovery()
         self.evicted = {"labels": 0, "used": 0}  # labels that came after their segments left the pool
         self.awaiting: dict[int, tuple[int, float]] = {}  # query id -> (seq, y): evicted, stored query asked for
-        self.round_deadline: float | None = None
-        self.round_retry_at = 0.0
         self.labellers: set[str] = set()
-        self.round_labels = 0
-        self.eval_buffer: dict[int, list[tuple[float, bool, int]]] = {}
+        self.abandoned = 0  # queries a round stopped waiting for (their labels are still used)
         self.last_publish_update = -1
         self.stop_requested = False
         self.done = False
@@ -119,6 +128,8 @@ class LearnerService:
             if self.learner.policy_version > 0 or resumed:
                 self._publish_policy()
             self._loop()
+            if self.done:
+                self._final_eval()
         finally:
             try:
                 path = self.checkpoint()
@@ -159,9 +170,7 @@ class LearnerService:
         # labeller answers (it may be down or still starting); SAC does not wait for them.
         self.recovery.start(self.label_seq)
         if self.learner.pending:  # a round was open at the checkpoint: give its labels time to come
-            self.round_deadline = time.time() + self.cfg.learner.label_timeout_s
-            self.round_started = time.time()
-            self.round_labels = 0
+            self.waiter.open(time.time(), self.learner.env_steps, len(self.learner.pending))
         self.run.log("resume", env_steps=self.learner.env_steps, checkpoint=str(path), labels=len(self.learner.prefs))
         return True
 
@@ -185,7 +194,7 @@ class LearnerService:
                     if seq == page.since + 1:  # answered without it: the segments are gone for good
                         del self.awaiting[qid]
                         self.evicted["labels"] += 1
-                        self.learner.add_labels({qid: y})
+                        self._add_label(qid, y)
                 continue
             self.recovery.recovered += n
             if page.records:
@@ -210,19 +219,17 @@ class LearnerService:
             self.awaiting.pop(qid, None)
             known = qid in self.learner.pending or qid in self.learner.late
             if known and not (y != NO_PREFERENCE and self._segments_gone(qid)):
-                if qid in self.learner.pending:
-                    self.round_labels += 1
-                return self.learner.add_labels({qid: y})
+                return self._add_label(qid, y)
             if known:
                 self.evicted["labels"] += 1
             if not rec.HasField("query") or qid in self.learner.labels_seen:
-                return self.learner.add_labels({qid: y}) if known else 0
+                return self._add_label(qid, y) if known else 0
             q = rec.query
             seg0 = decode_segment(q.seg0, self.cfg.run, self.obs_dim, self.act_dim)
             seg1 = decode_segment(q.seg1, self.cfg.run, self.obs_dim, self.act_dim)
-            if known and qid in self.learner.pending:
-                self.round_labels += 1
             used = int(self.learner.add_recovered_label(qid, seg0, seg1, y))
+            if used:
+                self.waiter.label(time.time())
             if known:
                 self.evicted["used"] += used
             return used
@@ -252,7 +259,7 @@ class LearnerService:
                 last_status = now
             if now - self.last_ckpt > lc.checkpoint_every_s:
                 self.checkpoint()
-            if self.learner.env_steps >= self.total_steps and self.round_deadline is None and not self._owed():
+            if not self.waiter.blocks_updates() and self.learner.done():
                 self.done = True
                 break
             if not did:
@@ -296,6 +303,9 @@ class LearnerService:
             self.received[a] = self.received.get(a, 0) + seg.length
             self.live_actors.add(a)
             seg.policy_version = int(m.policy_version)
+            # As in `trend train`: a segment's steps were taken before its boundary, so they earn
+            # updates by the schedule's state at the previous one.
+            self.learner.steps_taken(seg.length)
             self.learner.add_segment(seg)
             self.episode_returns[a] = self.episode_returns.get(a, 0.0) + seg.true_return
             self.episode_success[a] = self.episode_success.get(a, False) or bool(seg.successes.any())
@@ -304,15 +314,22 @@ class LearnerService:
                              updates=self.learner.sac.updates, labels=len(self.learner.prefs),
                              episode_return=self.episode_returns.pop(a),
                              episode_success=float(self.episode_success.pop(a)),
-                             **as_floats(getattr(self, "last_info", {})))
+                             **as_floats(self.last_info))
             first, _ = self.seg_versions.get(a, (seg.policy_version, 0))
             self.seg_versions[a] = (first, seg.policy_version)
             if self._round_due():  # open the round at the env step it is due, as `trend train` does
                 break
 
     def _round_due(self) -> bool:
-        return (self.round_deadline is None and self.learner.round_due() and bool(self.labellers)
-                and time.time() >= self.round_retry_at)
+        # Queries published while no labeller listens would be lost: wait for one to be alive.
+        return (bool(self.labellers) and self.waiter.may_open(time.time())
+                and self.learner.round_due(while_pending=self.waiter.mode == "async"))
+
+    def _add_label(self, qid: int, y: float) -> int:
+        n = self.learner.add_labels({qid: y})
+        if n:
+            self.waiter.label(time.time())
+        return n
 
     def _drain_labels(self) -> None:
         for _key, payload in self.label_inbox.drain():
@@ -337,8 +354,7 @@ class LearnerService:
                     self.awaiting[qid] = (lab.seq, y)
                     self._ask_evicted(lab.seq - 1)
                 continue
-            if self.learner.add_labels({qid: y}) or y < 0:
-                self.round_labels += 1
+            self._add_label(qid, y)
 
     def _drain_evals(self) -> None:
         for _key, payload in self.eval_inbox.drain():
@@ -351,15 +367,10 @@ class LearnerService:
             except BadMessage as e:
                 self.drops.add(f"eval:{e.reason}")
                 continue
-            buf = self.eval_buffer.setdefault(int(ev.policy_env_steps), [])
-            buf.append((ev.episode_return, ev.success, int(ev.policy_version)))
-            if len(buf) >= self.cfg.train.eval_episodes:
-                rets = [b[0] for b in buf]
-                succ = [float(b[1]) for b in buf]
-                self.run.log("eval", env_steps=int(ev.policy_env_steps), success_rate=float(np.mean(succ)),
-                             mean_return=float(np.mean(rets)), policy_version=buf[-1][2], episodes=len(buf))
-                self.last_eval = {"env_steps": int(ev.policy_env_steps), "success_rate": float(np.mean(succ))}
-                del self.eval_buffer[int(ev.policy_env_steps)]
+            rec = self.evals.add(int(ev.policy_env_steps), ev.episode_return, ev.success, int(ev.policy_version))
+            if rec is not None:
+                self.run.log("eval", **rec)
+                self.last_eval = rec
 
     def _answer_policy_queries(self) -> None:
         while True:
@@ -371,21 +382,13 @@ class LearnerService:
                 q.reply(self.keys.policy, self._snapshot)
             q.drop()
 
-    def _owed(self) -> bool:
-        """Updates still owed to the data already received (keeps the ratio exact at the end)."""
-        return self.learner.ready_to_update() and self.learner.sac.updates < self._target_updates()
-
-    def _target_updates(self) -> int:
-        beyond = max(0, sum(self.received.values()) - self.cfg.sac.seed_steps)
-        return int(self.cfg.sac.updates_per_step * beyond)
-
     def _updates(self, max_updates: int) -> bool:
         lrn = self.learner
-        if not lrn.ready_to_update() or self.round_deadline is not None:
+        if self.waiter.blocks_updates():
             return False
         n = 0
-        while n < max_updates and lrn.sac.updates < self._target_updates():
-            self.last_info = lrn.update()
+        while n < max_updates and lrn.updates_owed():
+            self.last_info = lrn.owed_update()
             n += 1
             if lrn.sac.updates - max(self.last_publish_update, 0) >= self.cfg.learner.publish_every:
                 lrn.bump_policy_version()
@@ -405,30 +408,18 @@ class LearnerService:
         self.run.log("policy", env_steps=self.learner.env_steps, version=version, updates=self.learner.sac.updates)
 
     def _control(self, stop: bool = False) -> pb.Control:
-        """Env-step credits: actors together may hold seed + updates/ratio + slack steps."""
-        cfg = self.cfg
-        total = sum(self.received.values())
-        if self.learner.ready_to_update() or total < cfg.sac.seed_steps:
-            allowed = cfg.sac.seed_steps + int(self.learner.sac.updates / cfg.sac.updates_per_step)
-        else:
-            allowed = cfg.sac.seed_steps  # waiting for the first reward round
-        allowed = min(allowed + cfg.learner.credit_slack, self.total_steps)
-        excess = max(0, allowed - total)
+        lrn = self.learner
         actors = sorted(self.live_actors) or sorted(self.received)
-        # Whole segments: an actor waits for a full segment's credit before starting one.
-        h = cfg.reward.segment_length
-        share = math.ceil(excess / max(1, len(actors)) / h) * h if excess > 0 else 0
-        granted = {a: self.received.get(a, 0) + share for a in actors}
-        return pb.Control(run=cfg.run, granted_steps=granted, stop=stop, learner_env_steps=self.learner.env_steps,
+        granted = self.limiter.grants(self.received, actors, lrn.sac.updates, lrn.ready_to_update(), lrn.learning_from)
+        return pb.Control(run=self.cfg.run, granted_steps=granted, stop=stop, learner_env_steps=lrn.env_steps,
                           received_steps=dict(self.received), incarnation=self.incarnation)
 
     def _reward_round(self) -> None:
-        lrn = self.learner
+        lrn, w = self.learner, self.waiter
         now = time.time()
-        if self.round_deadline is None:
-            # Queries published while no labeller listens would be lost: wait for one to be alive.
-            if not self._round_due():
-                return
+        if self._round_due():
+            abandoned = lrn.abandon_pending()  # async: the last round's unanswered queries stay welcome
+            asked_at = lrn.env_steps
             queries = lrn.make_queries()
             for q in queries:
                 msg = pb.PreferenceQuery(run=self.cfg.run, id=q.query_id, task=self.cfg.env.task, round=q.round,
@@ -436,29 +427,38 @@ class LearnerService:
                 for seg, field in ((lrn.pool.get(q.seg0), msg.seg0), (lrn.pool.get(q.seg1), msg.seg1)):
                     encode_segment(seg, self.cfg.run, self.cfg.env.task, out=field)
                 self.session.put(self.keys.query(q.query_id), msg.SerializeToString())
-            self.round_deadline = now + self.cfg.learner.label_timeout_s
-            self.round_started = now
-            self.round_asked_at = lrn.env_steps
-            self.round_labels = 0
+            w.open(now, asked_at, len(queries))
+            self.abandoned += abandoned
             return
-        if lrn.pending and now < self.round_deadline:
+        pending = len(lrn.pending)
+        if not w.should_train(now, pending):
             return
-        abandoned = lrn.abandon_pending()
-        self.round_deadline = None
-        labels_new = self.round_labels
+        abandoned = lrn.abandon_pending() if w.mode == "sync" else 0
+        self.abandoned += abandoned
         if len(lrn.prefs) == 0:
             # Nothing to learn from yet, and nothing can be updated without a reward model: ask
             # again soon (actors are held at the seed steps meanwhile) rather than after num_interact.
-            self.round_retry_at = now + 1.0
+            lrn.retry_round()
+            w.skipped(now)
             self.run.log("reward_skipped", env_steps=lrn.env_steps, abandoned=abandoned)
             return
         stats = lrn.train_reward()
-        self.run.log("reward", env_steps=lrn.env_steps, asked_at=getattr(self, "round_asked_at", None),
-                     round=lrn.reward_rounds, labels_new=labels_new,
-                     abandoned=abandoned, wait_s=now - self.round_started, reward_epochs=stats.epochs,
-                     reward_acc=stats.train_acc, reward_loss=stats.loss, selected_frac=stats.selected_frac,
-                     clean_ratio=stats.clean_ratio, clean_ratio_last_epoch=stats.clean_ratio_last_epoch,
-                     labels_total=len(lrn.prefs), **lrn.reward_quality())
+        wait = w.trained(now, len(lrn.pending))
+        self.run.log("reward", env_steps=lrn.env_steps, round=lrn.reward_rounds, abandoned=abandoned,
+                     late_waiting=len(lrn.late), **wait, **lrn.round_record(stats))
+
+    def _final_eval(self) -> None:
+        """The final policy, on the env and episodes `trend train` evaluates it on: in-process, so a
+        run ends with its final success whether or not an eval actor runs (compose may start none)
+        and without waiting for one to pick up the last snapshot."""
+        env = scheduled_eval_env(self.cfg)
+        try:
+            res = summary(evaluate(self.learner, env, self.cfg.train.eval_episodes))
+        finally:
+            env.close()
+        self.last_eval = {"env_steps": self.learner.env_steps, **res}
+        self.run.log("eval", env_steps=self.learner.env_steps, final=True, source="learner",
+                     policy_version=self.learner.policy_version, episodes=self.cfg.train.eval_episodes, **res)
 
     # ---- status ------------------------------------------------------------------------
     def _write_status(self, final: bool = False, **extra) -> None:
@@ -468,11 +468,22 @@ class LearnerService:
         self.status = {
             "env_steps": lrn.env_steps, "updates": lrn.sac.updates, "updates_per_s": round(ups, 1),
             "labels": len(lrn.prefs), "reward_rounds": lrn.reward_rounds, "policy_version": lrn.policy_version,
-            "success_rate": getattr(self, "last_eval", {}).get("success_rate"),
+            "success_rate": self.last_eval.get("success_rate"),
             "actors": sorted(self.live_actors), "received": dict(self.received), "dropped": self.drops.snapshot(),
             "segment_versions": {a: list(v) for a, v in self.seg_versions.items()},
             "label_seq": self.label_seq, "recovering": self.recovery.active,
             "labels_evicted": self.evicted["labels"], "labels_evicted_used": self.evicted["used"],
+            "rounds_mode": self.waiter.mode, "queries_pending": len(lrn.pending), "queries_late": len(lrn.late),
+            "queries_abandoned": self.abandoned, "labels_untrained": self.waiter.new_labels,
             "final": final, "done": self.done, "time": time.time(), **extra,
         }
         write_json_atomic(self.run.path / "status.json", self.status)
+
+
+def round_mode(cfg: ServiceConfig) -> RoundMode:
+    """``learner.rounds``; auto: lockstep rounds for the scripted labeller (as `trend train`), rounds
+    that never stop SAC or the actors for people and VLMs."""
+    mode = cfg.learner.rounds
+    if mode == "auto":
+        return "sync" if cfg.labeller.mode == "scripted" else "async"
+    return mode
