@@ -24,6 +24,11 @@ replayed models (they are the run's own), so it estimates that schedule's online
     python bench/denoise.py                 # the full protocol (see README)
     python bench/denoise.py --checkpoint runs/x/checkpoints/ckpt_000015000.pt --variants none tri
     python bench/denoise.py --checkpoint runs/x/checkpoints/ckpt_000020000.pt --replay --variants tri
+
+``--labels`` trains on an exported label set (`trend labels export`) instead: its pairs with a
+preference, 20% of those with a strict true preference held out (fixed seed) and scored against it.
+
+    python bench/denoise.py --labels labels.parquet --variants none tri
 """
 
 from __future__ import annotations
@@ -159,6 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
                    help="with --checkpoint: a reward setting for every variant, e.g. --set gamma=0.5")
     p.add_argument("--replay", action="store_true",
                    help="with --checkpoint: re-run the run's reward rounds on its label stream (see above)")
+    p.add_argument("--labels", help="train on an exported label set (trend labels export) instead (see above)")
     args = p.parse_args(argv)
     if args.checkpoint and not Path(args.checkpoint).is_file():
         p.error(f"--checkpoint: no such file: {args.checkpoint}")
@@ -177,6 +183,8 @@ def main(argv: list[str] | None = None) -> dict:
         torch.set_num_threads(args.threads)
     if args.checkpoint:
         return main_checkpoint(args)
+    if args.labels:
+        return main_labels(args)
     args.epochs = args.epochs or 15
     if args.quick:
         args.pairs, args.heldout, args.epochs, args.hidden, args.seeds, args.episodes_per_kind = \
@@ -223,6 +231,45 @@ def main(argv: list[str] | None = None) -> dict:
     if "tri" in summary and "none" in summary:
         # ratio: tri's clean-label ratio over the no-selection baseline's at the highest noise.
         out["ratio"] = summary["tri"][top]["clean_ratio"] / summary["none"][top]["clean_ratio"]
+    print(json.dumps(out))
+    return out
+
+
+def main_labels(args) -> dict:
+    """Every selector on the labelled pairs of a `trend labels export` file (y = P(sigma_1) of its label)."""
+    import pyarrow.parquet as pq
+
+    def arr(a, dtype=np.float32):
+        return np.asarray(a["values"], dtype).reshape(a["shape"])
+
+    rows = [r for r in pq.read_table(args.labels, columns=["seg0", "seg1", "label"]).to_pylist()
+            if r["label"] is not None and r["label"]["y"] is not None]
+    if not rows:
+        raise SystemExit(f"{args.labels}: no labelled pairs")
+    segs = [s for r in rows for s in (r["seg0"], r["seg1"])]  # segment 2i is pair i's sigma_0
+    pool = {"obs": np.stack([arr(s["obs"])[:-1] for s in segs]), "act": np.stack([arr(s["actions"]) for s in segs]),
+            "rew": np.stack([arr(s["rewards"]) for s in segs])}
+    pairs = np.arange(2 * len(rows)).reshape(-1, 2)
+    ret = pool["rew"].sum(1)
+    y = np.array([r["label"]["y"] for r in rows], np.float32)
+    y_true = rational_label(ret[pairs[:, 0]], ret[pairs[:, 1]]).astype(np.float32)
+    strict = np.flatnonzero(ret[pairs[:, 0]] != ret[pairs[:, 1]])
+    held_idx = np.random.default_rng(5).choice(strict, max(1, len(strict) // 5), replace=False) if len(strict) else []
+    train = np.setdiff1d(np.arange(len(rows)), held_idx)
+    decided = y_true != 0.5
+    noise = float((y[decided] != y_true[decided]).mean()) if decided.any() else None
+    epochs, seeds = (6, 1) if args.quick else (args.epochs or 15, args.seeds)
+    print(f"{args.labels}: {len(rows)} labelled pairs, label noise {noise}, {len(held_idx)} held out",
+          file=sys.stderr)
+    summary = {}
+    for v in args.variants:
+        runs = [run_one(VARIANTS[v], pool, pairs[train], y[train], y_true[train], pairs[held_idx], y_true[held_idx],
+                        epochs, args.hidden, seed, not args.fp32) for seed in range(seeds)]
+        summary[v] = {k: float(np.mean([r[k] for r in runs])) for k in ("clean_ratio", "heldout_acc")}
+        print(f"{v:16s} clean={summary[v]['clean_ratio']:.3f} held-out={summary[v]['heldout_acc']:.3f}",
+              file=sys.stderr)
+    out = {"bench": "denoise", "labels": str(args.labels), "pairs": len(rows), "train": int(len(train)),
+           "heldout": int(len(held_idx)), "label_noise": noise, "epochs": epochs, "seeds": seeds, "variants": summary}
     print(json.dumps(out))
     return out
 
