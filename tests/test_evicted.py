@@ -24,7 +24,10 @@ def test_a_label_for_evicted_segments_is_counted_and_used(tmp_path):
                         extra="[query]\npool_episodes = 2\n")
     env = {"MUJOCO_GL": "egl", "TREND_LABELLER__MODE": "human", "TREND_LABELLER__HUMAN__PORT": str(port),
            "TREND_LABELLER__HUMAN__TOKENS": '{alice = "tok-alice", bob = "tok-bob"}',
-           "TREND_LABELLER__HUMAN__LEASE_S": "600"}
+           "TREND_LABELLER__HUMAN__LEASE_S": "600",
+           # human mode's rounds are asynchronous: the reward is trained on bob's 19 labels once the
+           # oldest is 5 s old, while alice's query stays open
+           "TREND_LEARNER__RETRAIN_AFTER_S": "5"}
     la = Launcher(str(conf), tmp_path / "run", actors=1, steps=None, extra_env=env)
     la.start_learner()
     la.start_labeller()

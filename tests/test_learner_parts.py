@@ -10,25 +10,26 @@ from services.learner.rounds import RoundWaiter
 from services.learner.service import round_mode
 
 
-def test_credits_hold_actors_at_the_seed_steps_until_there_is_a_reward_then_follow_the_updates():
+def test_credits_stop_actors_where_the_first_round_is_due_then_follow_the_updates():
     lim = CreditLimiter(seed_steps=100, updates_per_step=1.0, slack=20, total_steps=1000, segment_length=20)
-    assert lim.allowed(0, 0, learning=False) == 120
-    assert lim.allowed(120, 0, learning=False) == 120  # past the seed steps, no reward: no more
-    assert lim.allowed(120, 30, learning=True) == 150  # 30 updates pay for 30 steps
-    assert lim.allowed(990, 900, learning=True) == 1000  # never past the run's end
-    # The first round was asked late, at 140 (no labeller yet at 100): steps count from there, or the
-    # actors, held at the seed steps, could never earn the updates that release them.
+    assert lim.allowed(0, 0, learning=False) == 100  # no round asked yet: no step past the seed steps
+    assert lim.allowed(100, 0, learning=False, start=100) == 120  # asked: the slack, while its labels come
+    assert lim.allowed(120, 30, learning=True, start=100) == 150  # 30 updates pay for 30 steps
+    assert lim.allowed(990, 900, learning=True, start=100) == 1000  # never past the run's end
+    # The first round was asked late, at 140: steps count from there, or the actors could never
+    # earn the updates that release them.
     assert lim.allowed(140, 0, learning=True, start=140) == 160
+    assert lim.allowed(100, 0, learning=True) == 120  # the oracle: learning from the seed steps
     half = CreditLimiter(100, 0.5, 0, 1000, 20)
-    assert half.allowed(200, 50, learning=True) == 200  # 50 updates at 0.5 a step pay for 100 steps
+    assert half.allowed(200, 50, learning=True, start=100) == 200  # 50 updates at 0.5 a step: 100 steps
 
 
 def test_credits_are_shared_in_whole_segments_on_top_of_what_each_actor_sent():
     lim = CreditLimiter(100, 1.0, 20, 1000, 20)
-    g = lim.grants({"a": 60, "b": 40}, ["a", "b"], updates=0, learning=False)
-    assert g == {"a": 80, "b": 60}  # excess 20 -> ceil(10 / 20) segments each
-    assert lim.grants({"a": 100, "b": 100}, ["a", "b"], 0, False) == {"a": 100, "b": 100}  # held
-    assert lim.grants({}, ["a"], 0, False) == {"a": 120}
+    g = lim.grants({"a": 60, "b": 20}, ["a", "b"], updates=0, learning=False)
+    assert g == {"a": 80, "b": 40}  # excess 20 -> ceil(10 / 20) segments each
+    assert lim.grants({"a": 60, "b": 60}, ["a", "b"], 0, False, start=100) == {"a": 60, "b": 60}  # held
+    assert lim.grants({}, ["a"], 0, False) == {"a": 100}
 
 
 def test_a_sync_round_blocks_updates_until_answered_or_timed_out():

@@ -12,15 +12,19 @@ class CreditLimiter:
         self.total_steps, self.segment_length = total_steps, segment_length
 
     def allowed(self, received: int, updates: int, learning: bool, start: int | None = None) -> int:
-        """Env steps all actors together may have taken: the step learning started from (``start``,
-        the schedule's: where the first round was asked; default the seed steps) plus the steps the
-        updates made so far pay for, plus the slack. Before the first reward (``learning`` false)
-        past the seed steps, only the seed steps: nothing can be updated without a reward model."""
-        if learning or received < self.seed_steps:
-            allowed = (self.seed_steps if start is None else start) + int(updates / self.ratio)
+        """Env steps all actors together may have taken. ``start``: the step learning started from
+        (the schedule's: where the first round was asked); ``learning``: a reward exists.
+        Learning: ``start`` plus the steps the updates so far pay for, plus the slack. First round
+        asked, its labels not in: ``start`` plus the slack (`trend train` would take those steps on
+        the new reward; they are owed updates). No round asked yet: exactly the seed steps, so the
+        first round is asked where `trend train` asks it even when the labeller comes late."""
+        if learning:
+            allowed = (self.seed_steps if start is None else start) + int(updates / self.ratio) + self.slack
+        elif start is not None:
+            allowed = start + self.slack
         else:
             allowed = self.seed_steps
-        return min(allowed + self.slack, self.total_steps)
+        return min(allowed, self.total_steps)
 
     def grants(self, received: dict[str, int], actors: list[str], updates: int, learning: bool,
                start: int | None = None) -> dict[str, int]:
