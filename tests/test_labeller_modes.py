@@ -1,4 +1,5 @@
-"""One labeller, switched between scripted and vlm mode by config alone, labels a learner's queries."""
+"""One labeller, switched between scripted, Gemini and OpenAI-compatible VLM by config alone, labels a
+learner's queries."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import pytest
 from services.bus import trend_pb2 as pb
 from services.launcher import Launcher
 from tests.fake_gemini import FakeGemini
+from tests.fake_openai import FakeOpenAI
 from tests.human_helpers import true_returns
 from tests.svc_helpers import status, write_config
 
@@ -27,19 +29,24 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("mode", ["scripted", "vlm"])
+@pytest.mark.parametrize("mode", ["scripted", "gemini", "openai"])
 def test_same_labeller_in_scripted_or_vlm_mode_labels_learner_queries(tmp_path, mode):
-    fake = FakeGemini(answer="1")
+    fake = FakeOpenAI(answer="1") if mode == "openai" else FakeGemini(answer="1")
     base = fake.start(_port())
-    env = {"MUJOCO_GL": "egl", "TREND_LABELLER__MODE": mode}
-    if mode == "vlm":
+    # sync rounds in every mode (vlm defaults to async): the rounds below wait for the labels compared
+    env = {"MUJOCO_GL": "egl", "TREND_LABELLER__MODE": "scripted" if mode == "scripted" else "vlm",
+           "TREND_LEARNER__ROUNDS": "sync"}
+    if mode != "scripted":  # the same keys for both VLM servers, but the backend and its key's variable
         env.update({"TREND_LABELLER__VLM__MODEL": "fake-model", "TREND_LABELLER__VLM__BASE_URL": json.dumps(base),
-                    "GEMINI_API_KEY": "k-123", "TREND_LABELLER__VLM__RENDER_SIZE": "96",
-                    "TREND_LABELLER__VLM__IMAGE_SIZE": "64"})
+                    "TREND_LABELLER__VLM__RENDER_SIZE": "96", "TREND_LABELLER__VLM__IMAGE_SIZE": "64"})
+    if mode == "gemini":
+        env["GEMINI_API_KEY"] = "k-123"
+    if mode == "openai":
+        env.update({"TREND_LABELLER__VLM__BACKEND": "openai", "OPENAI_API_KEY": "k-123"})
     conf = write_config(tmp_path / "c.toml", steps=600, label_timeout=20)
     la = Launcher(str(conf), tmp_path / "run", actors=1, steps=600, extra_env=env)
     try:
-        assert la.run(display=False, max_wall_s=240) == 0
+        assert la.run(display=False, max_wall_s=360) == 0  # two cores shared with other runs: VLM mode is slower
     finally:
         fake.stop()
     st = status(la.run_dir)
@@ -47,17 +54,26 @@ def test_same_labeller_in_scripted_or_vlm_mode_labels_learner_queries(tmp_path, 
     with sqlite3.connect(la.run_dir / "labeller" / "labels.sqlite3") as c:
         sources = {r[0] for r in c.execute("SELECT DISTINCT source FROM labels")}
     assert sources == ({"scripted"} if mode == "scripted" else {"vlm:fake-model"})
+    sdk = {"scripted": None, "gemini": "google-genai", "openai": "openai"}[mode]
     with sqlite3.connect(la.run_dir / "labeller" / "labels.sqlite3") as c:
         stored = c.execute("SELECT COUNT(*) FROM labels").fetchone()[0]
         assert c.execute("SELECT COUNT(*) FROM queries WHERE status='failed'").fetchone()[0] == 0
     assert stored >= st["labels"]  # the learner holds what arrived before it finished
-    if mode == "vlm":
+    lab = json.loads((la.run_dir / "labeller" / "status.json").read_text())
+    backend = "scripted" if sdk is None else f"vlm:fake-model@{sdk}"
+    assert list(lab["accuracy_by_backend"]) == [backend]
+    assert lab["accuracy_by_backend"][backend]["accuracy"] == lab["accuracy"]
+    if mode != "scripted":
         lab = json.loads((la.run_dir / "labeller" / "status.json").read_text())
         # two-stage: a describe and an answer request per answered query (identical image pairs are
         # answered from the cache), each request with both rendered frames
         assert len(fake.requests) == 2 * (stored - lab["counters"].get("vlm:cache_hit", 0))
-        assert all(sum("inline_data" in p or "inlineData" in p for p in FakeGemini.parts(r)) == 2
-                   for r in fake.requests)
+        if mode == "gemini":
+            assert all(sum("inline_data" in p or "inlineData" in p for p in FakeGemini.parts(r)) == 2
+                       for r in fake.requests)
+        else:
+            assert all(len(FakeOpenAI.images(r)) == 2 and r["headers"]["authorization"] == "Bearer k-123"
+                       for r in fake.requests)
         with sqlite3.connect(la.run_dir / "labeller" / "vlm.sqlite3") as c:
             assert c.execute("SELECT COUNT(*) FROM vlm_requests WHERE outcome='ok'").fetchone()[0] == len(fake.requests)
         assert b"k-123" not in (la.run_dir / "labeller" / "vlm.sqlite3").read_bytes()
@@ -78,6 +94,8 @@ def test_same_labeller_in_scripted_or_vlm_mode_labels_learner_queries(tmp_path, 
             decided += 1
             correct += int((choice == pb.PreferenceLabel.SECOND) == (r1 > r0))
     assert out["labels_checked"] == stored and decided > 0 and out["accuracy"] == pytest.approx(correct / decided)
+    assert out["accuracy_by_backend"][backend]["accuracy"] == pytest.approx(correct / decided)
+    assert out["exhausted_queries"] == 0
     if mode == "scripted":
         assert 0.4 < out["accuracy"] < 0.8  # eps = 0.4 flips (and ties never flip)
     else:  # the fake always answered "1": every label prefers sigma_1

@@ -190,9 +190,12 @@ class LabellerService:
         self._last_status = time.time()
         counts, counters = self.store.counts(), self.drops.snapshot()
         status = {"answered": self.answered, "inflight": len(self.inflight), **counts, **self.store.accuracy()}
+        per_backend = status.pop("accuracy_by_backend")
         write_json_atomic(self.status_path, {"mode": self.cfg.labeller.mode, "counters": counters, **status,
-                                             "time": time.time()})
-        record = {**status, **{f"counter/{k}": v for k, v in counters.items()}}
+                                             "accuracy_by_backend": per_backend, "time": time.time()})
+        # flat scalars for the sinks: accuracy/<backend> (e.g. accuracy/vlm:gpt-4o@openai)
+        record = {**status, **{f"accuracy/{k}": v["accuracy"] for k, v in per_backend.items()},
+                  **{f"counter/{k}": v for k, v in counters.items()}}
         if record != self._last_record:  # to the metrics sinks when something changed, against labels stored
             self.metrics.log("labeller", record, step=counts["labels"])
             self._last_record = record

@@ -73,6 +73,31 @@ def true_preference(payload: bytes) -> float | None:
     return None if r0 == r1 else float(r1 > r0)
 
 
+def backend_of(source: str, annotator: str) -> str:
+    """Which backend gave a label: scripted, human, or vlm:<model>@<sdk> (google-genai, openai, ...)."""
+    return f"{source}@{annotator}" if source.startswith("vlm:") and annotator else source
+
+
+@dataclass
+class _Tally:
+    checked: int = 0
+    decided: int = 0  # a preference for one segment, on a pair whose true returns differ
+    correct: int = 0
+    nopref: int = 0
+
+    def add(self, choice: int, truth: float | None) -> None:
+        self.checked += 1
+        if choice == pb.PreferenceLabel.NO_PREFERENCE:
+            self.nopref += 1
+        elif truth is not None:
+            self.decided += 1
+            self.correct += int(choice == (pb.PreferenceLabel.SECOND if truth else pb.PreferenceLabel.FIRST))
+
+    def summary(self) -> dict:
+        return {"labels_checked": self.checked, "accuracy": self.correct / self.decided if self.decided else None,
+                "no_preference": self.nopref}
+
+
 @dataclass
 class StoredLabel:
     seq: int
@@ -130,7 +155,7 @@ class LabelStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(SCHEMA)
-        self._tally = {"seq": 0, "checked": 0, "decided": 0, "correct": 0, "nopref": 0}
+        self._tally: dict = {"seq": 0, "all": _Tally(), "backends": {}}
         cols = {r[1] for r in self._db.execute("PRAGMA table_info(queries)")}
         if "error" not in cols:  # a store written by an older version
             self._db.execute("ALTER TABLE queries ADD COLUMN error TEXT")
@@ -249,35 +274,28 @@ class LabelStore:
         with self._lock:
             return [r[0] for r in self._db.execute("SELECT id FROM queries WHERE status='failed' ORDER BY id")]
 
-    def accuracy(self, limit: int | None = None) -> dict[str, float | int | None]:
+    def accuracy(self, limit: int | None = None) -> dict:
         """Agreement of stored labels with the true preference (the segments' ground-truth returns,
-        known for simulated queries): the VLM's or a human's label accuracy. Over all labels the
-        tally is kept incrementally (labels never change once stored), so the labeller's status
-        can ask every second without re-reading every query."""
+        known for simulated queries): the VLM's or a human's label accuracy, over all labels and per
+        backend (``backend_of``). Over all labels the tally is kept incrementally (labels never change
+        once stored), so the labeller's status can ask every second without re-reading every query."""
+        cols = ("SELECT l.seq, l.choice, l.source, l.annotator, q.payload FROM labels l "
+                "JOIN queries q ON q.id = l.query_id ")
         if limit:
-            sql, args = ("SELECT l.seq, l.choice, q.payload FROM labels l JOIN queries q ON q.id = l.query_id "
-                         "ORDER BY l.seq DESC LIMIT ?"), (int(limit),)
-            tally = {"seq": 0, "checked": 0, "decided": 0, "correct": 0, "nopref": 0}
+            sql, args = cols + "ORDER BY l.seq DESC LIMIT ?", (int(limit),)
+            tally: dict = {"seq": 0, "all": _Tally(), "backends": {}}
         else:
             tally = self._tally
-            sql, args = ("SELECT l.seq, l.choice, q.payload FROM labels l JOIN queries q ON q.id = l.query_id "
-                         "WHERE l.seq > ? ORDER BY l.seq"), (tally["seq"],)
+            sql, args = cols + "WHERE l.seq > ? ORDER BY l.seq", (tally["seq"],)
         with self._lock:
             rows = self._db.execute(sql, args).fetchall()
-        for seq, choice, payload in rows:
+        for seq, choice, source, annotator, payload in rows:
             tally["seq"] = max(tally["seq"], seq)
-            tally["checked"] += 1
-            if choice == pb.PreferenceLabel.NO_PREFERENCE:
-                tally["nopref"] += 1
-                continue
-            truth = true_preference(payload)
-            if truth is None:
-                continue
-            tally["decided"] += 1
-            tally["correct"] += int(choice == (pb.PreferenceLabel.SECOND if truth else pb.PreferenceLabel.FIRST))
-        return {"labels_checked": tally["checked"],
-                "accuracy": tally["correct"] / tally["decided"] if tally["decided"] else None,
-                "no_preference": tally["nopref"]}
+            truth = None if choice == pb.PreferenceLabel.NO_PREFERENCE else true_preference(payload)
+            for t in (tally["all"], tally["backends"].setdefault(backend_of(source, annotator), _Tally())):
+                t.add(choice, truth)
+        return {**tally["all"].summary(), "accuracy_by_backend": {k: v.summary() for k, v in
+                                                                 sorted(tally["backends"].items())}}
 
     def labels_since(self, seq: int, limit: int = 100_000) -> list[StoredLabel]:
         with self._lock:
