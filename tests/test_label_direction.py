@@ -1,5 +1,6 @@
 """Which segment a label prefers, pinned end to end for the scripted and VLM labellers: a labeller
-process, a real Zenoh session on the learner's side, and (VLM) a fake Gemini at the wire. The human
+process, a real Zenoh session on the learner's side, and (VLM) a fake Gemini or a fake
+OpenAI-compatible server at the wire. The human
 mode's left/right is pinned byte for byte in test_human.py and test_page.py."""
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from services.bus.codec import decode_segment, label_to_y
 from services.config import VlmConfig
 from services.labeller.vlm import VlmImages
 from tests.fake_gemini import FakeGemini
+from tests.fake_openai import FakeOpenAI
 from tests.human_helpers import FakeLearner, LabellerProcess, free_port, segments, true_returns
 from tests.svc_helpers import wait_for
 from trend_core.teacher import rational_label
@@ -59,11 +61,20 @@ def test_scripted_at_eps_0_prefers_the_larger_true_return(tmp_path):
     assert seen == {pb.PreferenceLabel.FIRST, pb.PreferenceLabel.SECOND}
 
 
-def test_vlm_answer_0_is_the_first_segment_and_1_the_second_at_the_learner(tmp_path):
-    fake = FakeGemini(answer="0")
+def _sent_images(req: dict, backend: str) -> list[bytes]:
+    if backend == "openai":
+        return [_b64(u.removeprefix("data:image/png;base64,")) for u in FakeOpenAI.images(req)]
+    return [_b64((p.get("inline_data") or p["inlineData"])["data"])
+            for p in FakeGemini.parts(req) if "inline_data" in p or "inlineData" in p]
+
+
+@pytest.mark.parametrize("backend", ["google-genai", "openai"])
+def test_vlm_answer_0_is_the_first_segment_and_1_the_second_at_the_learner(tmp_path, backend):
+    fake = FakeOpenAI(answer="0") if backend == "openai" else FakeGemini(answer="0")
     base = fake.start(free_port())
     env = {"TREND_LABELLER__MODE": "vlm", "TREND_LABELLER__VLM__MODEL": "fake-model",
-           "TREND_LABELLER__VLM__BASE_URL": json.dumps(base), "GEMINI_API_KEY": "k-1",
+           "TREND_LABELLER__VLM__BACKEND": backend, "TREND_LABELLER__VLM__BASE_URL": json.dumps(base),
+           "GEMINI_API_KEY": "k-1", "OPENAI_API_KEY": "k-1",
            "TREND_LABELLER__VLM__RENDER_SIZE": "96", "TREND_LABELLER__VLM__IMAGE_SIZE": "64"}
     lab, learner = _ready(tmp_path, env)
     try:
@@ -83,8 +94,7 @@ def test_vlm_answer_0_is_the_first_segment_and_1_the_second_at_the_learner(tmp_p
     # "Picture 1" is sigma_0: the images the fake was shown, byte for byte against this process's rendering
     images = VlmImages(VlmConfig(model="fake-model", render_size=96, image_size=64), "button-press-v3")
     for req, qid in ((fake.requests[n0 - 1], 300), (fake.requests[-1], 301)):
-        sent = [_b64((p.get("inline_data") or p["inlineData"])["data"])
-                for p in FakeGemini.parts(req) if "inline_data" in p or "inlineData" in p]
+        sent = _sent_images(req, backend)
         q = learner.asked[qid]
         want = [images.image(decode_segment(s, "h")) for s in (q.seg0, q.seg1)]
         assert want[0] != want[1] and sent == want

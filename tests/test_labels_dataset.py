@@ -157,3 +157,14 @@ def test_labels_export_import_serve_export_round_trip(tmp_path):
     with pytest.raises(subprocess.CalledProcessError):  # import seeds a new store only
         subprocess.run([sys.executable, "-m", "services.cli", "labels", "import", str(first), "--run-dir", str(run_b)],
                        check=True, capture_output=True, cwd=ROOT)
+
+    # the selector comparison runs on the exported set: every labelled pair, its noise from the file
+    r = subprocess.run([sys.executable, "bench/denoise.py", "--labels", str(first), "--quick", "--variants", "none",
+                        "tri", "--plot", ""], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    labelled = [x for x in rows.values() if x["label"] and x["label"]["y"] is not None]
+    truth = [float(sum(x["seg1"]["rewards"]["values"]) > sum(x["seg0"]["rewards"]["values"])) for x in labelled]
+    wrong = sum(x["label"]["y"] != t for x, t in zip(labelled, truth, strict=True))
+    assert res["pairs"] == 7 and res["label_noise"] == pytest.approx(wrong / 7)
+    assert set(res["variants"]) == {"none", "tri"} and all(0 <= v["clean_ratio"] <= 1 for v in res["variants"].values())
