@@ -71,11 +71,15 @@ PROTOCOLS = {
     # The oracle-calibrated CPU protocol (README): the calibrated budget; a first round of 400 queries
     # when the 5k BC-policy seed steps are done, then 400 every 10k steps (4,000 labels; PEBBLE/RIME's
     # Meta-World budgets are 10k-20k), 20 epochs a round with a 5-epoch keep-rate warm-up (so the
-    # keep-rate reaches gamma); Q-filtered BC. Every method gets the same settings.
+    # keep-rate reaches gamma); Q-filtered BC with the demos in the critic's batch (the filter needs a
+    # critic that has seen demo actions: trained on replay alone, the actor's own mean action is the
+    # critic's local maximum and the filter drops every demo - measured: 0% of demo rows kept, 0%
+    # success from 10k to 35k steps). Every method gets the same settings.
     "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2, 3, 4],
             "methods": ["trend", "pebble", "oracle", "bc"], "steps": 100_000, "parallel": 2, "final_episodes": 100,
             "set": [*CALIB, "reward.num_interact=10000", "reward.reward_batch=400", "reward.max_feedback=4000",
-                    "reward.epochs=20", "reward.warmup_epochs=5", "bc.q_filter=true"]},
+                    "reward.epochs=20", "reward.warmup_epochs=5", "bc.q_filter=true",
+                    "bc.expert_in_critic=true"]},
     # The paper's settings as far as it states them (PEBBLE's otherwise): 1M steps, batch 512, fp32,
     # 100 queries every 5k steps; all three tasks and noise levels, five seeds.
     "gpu": {"config": "configs/button-press.toml", "tasks": ["button-press-v3", "drawer-open-v3", "hammer-v3"],
