@@ -71,15 +71,14 @@ PROTOCOLS = {
     # The oracle-calibrated CPU protocol (README): the calibrated budget; a first round of 400 queries
     # when the 5k BC-policy seed steps are done, then 400 every 10k steps (4,000 labels; PEBBLE/RIME's
     # Meta-World budgets are 10k-20k), 20 epochs a round with a 5-epoch keep-rate warm-up (so the
-    # keep-rate reaches gamma); Q-filtered BC with the demos in the critic's batch (the filter needs a
-    # critic that has seen demo actions: trained on replay alone, the actor's own mean action is the
-    # critic's local maximum and the filter drops every demo - measured: 0% of demo rows kept, 0%
-    # success from 10k to 35k steps). Every method gets the same settings.
+    # keep-rate reaches gamma); the paper's BC term. Every method gets the same settings; the levers
+    # beyond the paper are measured as --set variants (README). Q-filtered BC failed here: after BC
+    # pretraining the policy's mean action sits at the critic's local maximum, so the filter dropped
+    # every demo row (with or without the demos in the critic's batch) and success fell to 0%.
     "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2, 3, 4],
             "methods": ["trend", "pebble", "oracle", "bc"], "steps": 100_000, "parallel": 2, "final_episodes": 100,
             "set": [*CALIB, "reward.num_interact=10000", "reward.reward_batch=400", "reward.max_feedback=4000",
-                    "reward.epochs=20", "reward.warmup_epochs=5", "bc.q_filter=true",
-                    "bc.expert_in_critic=true"]},
+                    "reward.epochs=20", "reward.warmup_epochs=5"]},
     # The paper's settings as far as it states them (PEBBLE's otherwise): 1M steps, batch 512, fp32,
     # 100 queries every 5k steps; all three tasks and noise levels, five seeds.
     "gpu": {"config": "configs/button-press.toml", "tasks": ["button-press-v3", "drawer-open-v3", "hammer-v3"],
@@ -114,12 +113,15 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
         args += ["--set", s]
     record_path = run_dir / RUN_RECORD
     done = json.loads(record_path.read_text()) if record_path.exists() else None
-    if done is None or done.get("rc") != 0 or done.get("args") != args[3:]:
+    want = resolved_config(ROOT / config, sets, steps)
+    same = done is not None and (done.get("config") == want if "config" in done else done.get("args") == args[3:])
+    if not same or done.get("rc") != 0:
         t0 = time.time()
         run_dir.mkdir(parents=True, exist_ok=True)
         with open(out / f"{run_dir.name}.log", "ab") as log:
             rc = subprocess.run(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode
-        done = {"rc": rc, "args": args[3:], "wall_s": time.time() - t0, "command": " ".join(args[3:])}
+        done = {"rc": rc, "args": args[3:], "wall_s": time.time() - t0, "command": " ".join(args[3:]),
+                "config": want}
         record_path.write_text(json.dumps(done, indent=1))
     if done["rc"] == 0 and final_episodes and done.get("final_episodes") != final_episodes:
         done["final_reeval"] = final_reeval(run_dir, final_episodes)
@@ -129,6 +131,17 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
         done["reeval_curve"] = checkpoint_reevals(run_dir, final_episodes)
         record_path.write_text(json.dumps(done, indent=1))
     return {"method": method, "task": task, "eps": eps, "seed": seed, "run_dir": str(run_dir), **done}
+
+
+def resolved_config(config: Path, sets: list[str], steps: int) -> dict:
+    """The config a run gets from these settings (what decides whether a finished run can be reused:
+    the same config however the --set items were ordered or spelled)."""
+    from services.config import load_service_config
+    from trend_core.config import parse_overrides
+
+    cfg = load_service_config(config, environ={}, overrides=parse_overrides(sets))
+    cfg.train.total_steps = steps
+    return cfg.model_dump(mode="json")
 
 
 def method_extras(method: str, sets: list[str]) -> list[str]:
