@@ -195,6 +195,8 @@ def format_status(st: dict, steps: int | None) -> str:
     total = f"/{steps}" if steps else ""
     succ = st.get("success_rate")
     succ_s = "-" if succ is None else f"{100 * succ:.0f}%"
-    return (f"env steps {st['env_steps']}{total} | updates {st['updates']} ({st['updates_per_s']}/s) | "
+    frac = st.get("update_time_frac")
+    busy = "" if frac is None else f", {100 * frac:.0f}% of the time"
+    return (f"env steps {st['env_steps']}{total} | updates {st['updates']} ({st['updates_per_s']}/s{busy}) | "
             f"labels {st['labels']} | rounds {st['reward_rounds']} | policy v{st['policy_version']} | "
             f"success {succ_s} | actors {len(st['actors'])} | dropped {sum(st['dropped'].values())}")

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher import Launcher
+from services.launcher import Launcher, format_status
 from tests.svc_helpers import metrics, since_resume, status, stored_labels, wait_for, write_config
 
 pytestmark = pytest.mark.slow
@@ -69,6 +69,9 @@ def test_trend_up_runs_actors_learner_labeller_and_eval_to_completion(launcher_f
     assert len(metrics(la.run_dir, "eval")) >= 2
     # updates kept the configured ratio of 1 per env step beyond the seed steps
     assert st["updates"] == st["env_steps"] - 100
+    # the learner's share of wall time in updates is measured and shown on the status line
+    assert 0.0 < st["update_time_frac"] <= 1.0
+    assert f"{100 * st['update_time_frac']:.0f}% of the time" in format_status(st, 1000)
     # every process exited cleanly, the learner with a final checkpoint at the last env step
     assert {c.name: c.proc.returncode for c in la.children} == {c.name: 0 for c in la.children}
     ckpts = sorted((la.run_dir / "checkpoints").glob("ckpt_*.pt"))

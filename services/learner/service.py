@@ -77,6 +77,10 @@ class LearnerService:
         self.done = False
         self.incarnation = int(time.time() * 1000)
         self._ups_window: list[tuple[float, int]] = []
+        # Wall time spent in SAC updates, and when the first one ran: the share of the learner's time
+        # that goes to learning once it may learn (the rest is the bus, reward rounds, checkpoints).
+        self._update_s = 0.0
+        self._learning_since: float | None = None
         self.status: dict = {}
 
     # ---- lifecycle ---------------------------------------------------------------------
@@ -387,6 +391,7 @@ class LearnerService:
         if self.waiter.blocks_updates():
             return False
         n = 0
+        t0 = time.perf_counter()
         while n < max_updates and lrn.updates_owed():
             self.last_info = lrn.owed_update()
             n += 1
@@ -394,6 +399,9 @@ class LearnerService:
                 lrn.bump_policy_version()
                 self._publish_policy()
         if n:
+            self._update_s += time.perf_counter() - t0
+            if self._learning_since is None:
+                self._learning_since = time.time()
             self._ups_window.append((time.time(), lrn.sac.updates))
             self._ups_window = self._ups_window[-50:]
         return n > 0
@@ -465,8 +473,11 @@ class LearnerService:
         w = self._ups_window
         ups = (w[-1][1] - w[0][1]) / (w[-1][0] - w[0][0]) if len(w) > 1 and w[-1][0] > w[0][0] else 0.0
         lrn = self.learner
+        since = self._learning_since
+        frac = min(1.0, self._update_s / (time.time() - since)) if since and time.time() > since else None
         self.status = {
             "env_steps": lrn.env_steps, "updates": lrn.sac.updates, "updates_per_s": round(ups, 1),
+            "update_time_frac": None if frac is None else round(frac, 3),
             "labels": len(lrn.prefs), "reward_rounds": lrn.reward_rounds, "policy_version": lrn.policy_version,
             "success_rate": self.last_eval.get("success_rate"),
             "actors": sorted(self.live_actors), "received": dict(self.received), "dropped": self.drops.snapshot(),
