@@ -213,3 +213,21 @@ def test_oracle_expert_buffer_keeps_the_demos_simulator_reward():
                                           "sac": {"hidden": 8, "layers": 1}, "reward": {"hidden": 8, "layers": 1}})
         lrn = TrendLearner(cfg, 5, 2, demo)
         np.testing.assert_array_equal(lrn.expert.reward[:10], expected)
+
+
+def test_actor_delay_keeps_the_actor_and_temperature_still_while_the_critic_learns():
+    torch.manual_seed(0)
+    sac = SAC(5, 2, SACConfig(hidden=16, layers=1, actor_delay_updates=3), torch.device("cpu"))
+    batch = {"obs": torch.randn(32, 5), "act": torch.rand(32, 2) * 2 - 1, "next_obs": torch.randn(32, 5),
+             "reward": torch.randn(32), "not_done": torch.ones(32)}
+    actor0 = [p.detach().clone() for p in sac.actor.parameters()]
+    critic0 = [p.detach().clone() for p in sac.critic.parameters()]
+    alpha0 = float(sac.log_alpha)
+    for _ in range(3):
+        info = sac.update(batch, batch["obs"])
+    assert "actor_loss" not in info and float(sac.log_alpha) == alpha0
+    assert all(torch.equal(a, b) for a, b in zip(actor0, sac.actor.parameters(), strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(critic0, sac.critic.parameters(), strict=True))
+    info = sac.update(batch, batch["obs"])  # the fourth update moves the actor too
+    assert "actor_loss" in info
+    assert not all(torch.equal(a, b) for a, b in zip(actor0, sac.actor.parameters(), strict=True))

@@ -137,6 +137,10 @@ class SACConfig(_Section):
     # Beyond the paper (off): LayerNorm after every hidden layer of both critics (RLPD, Ball et al.
     # 2023), which bounds Q's growth when the critic is trained on few or off-distribution samples.
     critic_layernorm: bool = False
+    # Beyond the paper (0: off): critic-only updates first. Right after the seed steps the critic is
+    # untrained, and an actor that ascends it leaves the BC-pretrained policy within a few thousand
+    # updates (true returns fell from ~420 to ~60 on the learned and the true reward alike).
+    actor_delay_updates: int = Field(0, ge=0)
 
     @model_validator(mode="after")
     def _log_std_order(self) -> SACConfig:

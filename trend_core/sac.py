@@ -9,6 +9,8 @@ Options beyond the paper (each off by default, each a config key):
     bc.q_filter      the BC term only on demo states where min_i Q_i(s, a_demo) > min_i Q_i(s, mu(s))
                      (Nair et al. 2018): the demo holds the policy only where the critic still rates it higher
     sac.critic_layernorm  LayerNorm after every hidden layer of the critics (RLPD, Ball et al. 2023)
+    sac.actor_delay_updates  the critic learns alone for this many updates before the actor (and the
+                     temperature) follow it, so the BC-pretrained policy never climbs an untrained Q
 
 The twin critics are one module with batched weights (one matmul per layer for both).
 """
@@ -188,7 +190,7 @@ class SAC:
         self.critic_opt.step()
         info["critic_loss"] = critic_loss.detach()
 
-        if self.updates % cfg.actor_update_every == 0:
+        if self.updates >= cfg.actor_delay_updates and self.updates % cfg.actor_update_every == 0:
             # The actor's loss reaches the critic only through the action: with the critic's weights
             # frozen, backward skips their gradients (a third of the actor phase's matmuls), which
             # the next critic step would discard anyway.
