@@ -7,13 +7,13 @@ request (path, headers, body) so tests can check what the SDKs actually sent.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections import deque
 
-import uvicorn
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
+
+from tests.local_server import ThreadedServer
 
 
 def _reply(text: str) -> dict:
@@ -32,7 +32,7 @@ class FakeGemini:
         self.requests: list[dict] = []
         self.app = FastAPI()
         self.app.add_api_route("/{version}/models/{model_action:path}", self._handle, methods=["POST"])
-        self.server: uvicorn.Server | None = None
+        self._server = ThreadedServer(self.app)
 
     async def _handle(self, version: str, model_action: str, request: Request):
         body = await request.json()
@@ -53,19 +53,11 @@ class FakeGemini:
         return JSONResponse(_reply(item[1]))
 
     def start(self, port: int) -> str:
-        config = uvicorn.Config(self.app, host="127.0.0.1", port=port, log_level="warning")
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        deadline = time.time() + 10
-        while not self.server.started and time.time() < deadline:
-            time.sleep(0.05)
+        self._server.serve(port)
         return f"http://127.0.0.1:{port}"
 
     def stop(self) -> None:
-        if self.server is not None:
-            self.server.should_exit = True
-            self.thread.join(10)
+        self._server.stop()
 
     @staticmethod
     def parts(req: dict) -> list[dict]:

@@ -4,13 +4,13 @@ answers from a scripted plan and records every request (path, headers, body), li
 
 from __future__ import annotations
 
-import threading
 import time
 from collections import deque
 
-import uvicorn
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
+
+from tests.local_server import ThreadedServer
 
 
 def _reply(model: str, text: str) -> dict:
@@ -29,7 +29,7 @@ class FakeOpenAI:
         self.requests: list[dict] = []
         self.app = FastAPI()
         self.app.add_api_route("/{prefix:path}/chat/completions", self._handle, methods=["POST"])
-        self.server: uvicorn.Server | None = None
+        self._server = ThreadedServer(self.app)
 
     async def _handle(self, prefix: str, request: Request):
         body = await request.json()
@@ -49,18 +49,11 @@ class FakeOpenAI:
 
     def start(self, port: int) -> str:
         """Serves at http://127.0.0.1:PORT/v1 (the base_url an OpenAI client is given)."""
-        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=port, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        deadline = time.time() + 10
-        while not self.server.started and time.time() < deadline:
-            time.sleep(0.05)
+        self._server.serve(port)
         return f"http://127.0.0.1:{port}/v1"
 
     def stop(self) -> None:
-        if self.server is not None:
-            self.server.should_exit = True
-            self.thread.join(10)
+        self._server.stop()
 
     @staticmethod
     def parts(req: dict) -> list[dict]:

@@ -49,6 +49,16 @@ def segments(n: int, h: int = 20, seed: int = 0):
     return out
 
 
+
+def terminate(proc: subprocess.Popen | None) -> None:
+    """SIGTERM a child still running, SIGKILL it after 20 s."""
+    if proc and proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
 class HumanLabeller:
     # Shuffle seed 3: the first leases are shown swapped, then not (random.Random(3)), so both are exercised.
     def __init__(self, run_dir: Path, overlap: float = 0.0, lease_s: float = 300, shuffle_seed: int = 3):
@@ -84,12 +94,7 @@ class HumanLabeller:
         self.proc.wait()
 
     def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+        terminate(self.proc)
 
 
 class FakeLearner:
@@ -169,9 +174,4 @@ class LabellerProcess:
             return {}
 
     def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+        terminate(self.proc)
