@@ -49,7 +49,6 @@ def segments(n: int, h: int = 20, seed: int = 0):
     return out
 
 
-
 def terminate(proc: subprocess.Popen | None) -> None:
     """SIGTERM a child still running, SIGKILL it after 20 s."""
     if proc and proc.poll() is None:
