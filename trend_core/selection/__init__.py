@@ -52,6 +52,25 @@ class Selector(Protocol):
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
+class Stateless:
+    """Base of the selectors that keep no state across calls: every hook but the selection is a no-op."""
+
+    def __init__(self, cfg: RewardConfig):
+        self.cfg = cfg
+
+    def start_round(self, fresh_models: bool) -> None:
+        pass
+
+    def end_epoch(self) -> None:
+        pass
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
 SELECTORS: dict[str, type] = {}
 
 

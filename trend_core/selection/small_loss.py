@@ -11,13 +11,12 @@ flip_confident) are compared in bench/denoise.py.
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import torch
 
-from trend_core.config import RewardConfig
 from trend_core.selection import (
     Selection,
+    Stateless,
     estimate_noise_rate,
     peer_of,
     register,
@@ -27,23 +26,8 @@ from trend_core.selection import (
 )
 
 
-class SmallLoss:
+class SmallLoss(Stateless):
     """Shared by self and tri: the keep-rate and the small-loss masks."""
-
-    def __init__(self, cfg: RewardConfig):
-        self.cfg = cfg
-
-    def start_round(self, fresh_models: bool) -> None:
-        pass
-
-    def end_epoch(self) -> None:
-        pass
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        pass
 
     def keep_rate(self, epoch: int, probs: torch.Tensor | None = None, y: torch.Tensor | None = None) -> float:
         """Selection rate for this epoch: gamma, optionally estimated, ramped from 1 (co-teaching)."""
