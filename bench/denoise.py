@@ -14,7 +14,7 @@ and the truth, from a `trend train` / `trend up` checkpoint): each selector trai
 exactly those labels with the run's reward settings, and the held-out score becomes how well r_hat
 ranks the run's segment pool by true return. It answers "what would another selector have made of
 the labels this run actually got". ``--replay`` re-runs the run's reward rounds instead: round r
-trains (fresh models if the run used them, the run's early stop) on the first r * reward_batch labels
+trains (fresh models if the run used them, the run's early stop) on the first r * query.per_round labels
 in the order they arrived, so the clean ratio is counted as the learner counts it online — minutes
 per schedule instead of a whole learning run. Its first model seed is the run's, so with the run's own
 settings it retraces the run's rounds exactly; with other settings, queries do not follow the
@@ -44,7 +44,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trend_core.config import ConfigError, RewardConfig, TeacherConfig, parse_overrides  # noqa: E402
+from trend_core.config import (  # noqa: E402
+    ConfigError,
+    RewardConfig,
+    SelectionConfig,
+    TeacherConfig,
+    migrate_stored,
+    parse_overrides,
+)
 from trend_core.demos import rollout_expert  # noqa: E402
 from trend_core.envs import MetaWorldEnv  # noqa: E402
 from trend_core.queries import SegmentPool  # noqa: E402
@@ -53,22 +60,36 @@ from trend_core.reward_training import PreferenceDataset, RewardTrainer  # noqa:
 from trend_core.runfolder import RunFolder  # noqa: E402
 from trend_core.teacher import ScriptedTeacher, rational_label  # noqa: E402
 
-# Selector variants: the paper's four, and the options beyond the paper (same keys as the config).
+# Selector variants: the paper's four, and the options beyond the paper ([selection] keys).
 VARIANTS: dict[str, dict] = {
-    "none": {"selector": "none"},
-    "self": {"selector": "self"},
-    "tri": {"selector": "tri"},
-    "rime": {"selector": "rime"},
+    "none": {"method": "none"},
+    "self": {"method": "self"},
+    "tri": {"method": "tri"},
+    "rime": {"method": "rime"},
     # keep what the peer does not confidently contradict (P(label) >= 0.2) instead of a fixed share
-    "tri+thr": {"selector": "tri", "keep_threshold": 0.2},
+    "tri+thr": {"method": "tri", "keep_threshold": 0.2},
     # judge each pair by the model that never trains on it (no memorised noisy labels), P >= 0.3
-    "tri+holdout": {"selector": "tri", "holdout": True, "keep_threshold": 0.3},
-    "tri+warmup": {"selector": "tri", "warmup_epochs": 5},
-    "tri+warmup+g0.5": {"selector": "tri", "warmup_epochs": 5, "gamma": 0.5},
-    "tri+auto": {"selector": "tri", "gamma_auto": True, "warmup_epochs": 2},
-    "tri+agree": {"selector": "tri", "agree": True},
-    "tri+flip": {"selector": "tri", "flip_confident": 0.9, "warmup_epochs": 2},
+    "tri+holdout": {"method": "tri", "holdout": True, "keep_threshold": 0.3},
+    "tri+warmup": {"method": "tri", "keep_rate_warmup_epochs": 5},
+    "tri+warmup+g0.5": {"method": "tri", "keep_rate_warmup_epochs": 5, "keep_rate": 0.5},
+    "tri+auto": {"method": "tri", "keep_rate_auto": True, "keep_rate_warmup_epochs": 2},
+    "tri+agree": {"method": "tri", "agree": True},
+    "tri+flip": {"method": "tri", "flip_confident": 0.9, "keep_rate_warmup_epochs": 2},
 }
+
+
+def split_overrides(overrides: dict) -> tuple[dict, dict]:
+    """``--set`` keys into ([reward] settings, [selection] settings); anything else is an error."""
+    reward, selection = {}, {}
+    for key, value in overrides.items():
+        if key in SelectionConfig.model_fields:
+            selection[key] = value
+        elif key in RewardConfig.model_fields:
+            reward[key] = value
+        else:
+            raise ConfigError(f"--set: {key!r} is neither a [reward] nor a [selection] setting "
+                              "(e.g. --set keep_rate=0.5)")
+    return reward, selection
 DEFAULT_VARIANTS = ["none", "self", "tri", "rime", "tri+thr", "tri+holdout"]
 
 
@@ -129,11 +150,11 @@ def gather(pool, pairs):
 
 def run_one(variant: dict, pool, train_pairs, y, y_true, held, held_y, epochs: int, hidden: int,
             seed: int, bf16: bool) -> dict[str, float]:
-    cfg = RewardConfig(hidden=hidden, epochs=epochs, early_stop_acc=1.0, bf16=bf16, **variant)
+    cfg = RewardConfig(hidden=hidden, epochs=epochs, early_stop_acc=1.0, bf16=bf16)
     torch.manual_seed(seed)
     ens = RewardEnsemble(pool["obs"].shape[-1], pool["act"].shape[-1], cfg.ensemble_size, cfg.hidden,
                          cfg.layers, seed)
-    trainer = RewardTrainer(ens, cfg, torch.device("cpu"), seed)
+    trainer = RewardTrainer(ens, cfg, SelectionConfig(**variant), torch.device("cpu"), seed)
     obs, act = gather(pool, train_pairs)
     data = PreferenceDataset(obs.shape[-1], act.shape[-1], obs.shape[2], len(y))
     data.add(obs, act, y, y_true)
@@ -161,7 +182,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--checkpoint", help="train on this run checkpoint's labelled pairs instead (see above)")
     p.add_argument("--first", type=int, help="with --checkpoint: only the first N labelled pairs")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="with --checkpoint: a reward setting for every variant, e.g. --set gamma=0.5")
+                   help="with --checkpoint: a [reward] or [selection] setting for every variant, "
+                        "e.g. --set keep_rate=0.5")
     p.add_argument("--replay", action="store_true",
                    help="with --checkpoint: re-run the run's reward rounds on its label stream (see above)")
     p.add_argument("--labels", help="train on an exported label set (trend labels export) instead (see above)")
@@ -174,11 +196,9 @@ def main(argv: list[str] | None = None) -> dict:
         p.error("--replay and --set need --checkpoint")
     try:
         args.overrides = parse_overrides(args.set)
+        args.reward_set, args.selection_set = split_overrides(args.overrides)
     except ConfigError as e:
         p.error(str(e))
-    for key in args.overrides:
-        if key not in RewardConfig.model_fields:
-            p.error(f"--set: {key!r} is not a [reward] setting (e.g. --set gamma=0.5)")
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.checkpoint:
@@ -277,7 +297,8 @@ def main_labels(args) -> dict:
 def main_checkpoint(args) -> dict:
     """Every selector on one run's real labels: fresh models, the run's reward settings, the run's pool."""
     ck = RunFolder.load_checkpoint(Path(args.checkpoint))
-    learner, run_reward = ck["learner"], dict(ck["config"]["reward"])
+    run_cfg = migrate_stored(ck["config"])  # under today's key names, whatever version wrote it
+    learner, run_reward, run_selection = ck["learner"], dict(run_cfg["reward"]), dict(run_cfg["selection"])
     prefs = learner["prefs"]
     n = len(prefs["y"]) if args.first is None else min(args.first, len(prefs["y"]))
     if args.quick:
@@ -307,17 +328,18 @@ def main_checkpoint(args) -> dict:
             seed = run_seed + i if args.replay else i
             if args.replay:  # the run's schedule as it ran: its early stop, its re-initialisation
                 cfg = RewardConfig(**{**run_reward, "epochs": epochs, "bf16": run_reward["bf16"] and not args.fp32,
-                                      **VARIANTS[v], **args.overrides})
+                                      **args.reward_set})
             else:  # one round on every label, early stop off so every variant trains as long
                 cfg = RewardConfig(**{**run_reward, "epochs": epochs, "early_stop_acc": 1.0, "bf16": not args.fp32,
-                                      "reinit_each_round": False, **VARIANTS[v], **args.overrides})
+                                      "reinit_each_round": False, **args.reward_set})
+            sel = SelectionConfig(**{**run_selection, **VARIANTS[v], **args.selection_set})
             torch.manual_seed(seed)
             ens = RewardEnsemble(obs.shape[-1], act.shape[-1], cfg.ensemble_size, cfg.hidden, cfg.layers, seed)
-            trainer = RewardTrainer(ens, cfg, torch.device("cpu"), seed)
+            trainer = RewardTrainer(ens, cfg, sel, torch.device("cpu"), seed)
             data = PreferenceDataset(obs.shape[-1], act.shape[-1], obs.shape[2], len(y))
             t = time.time()
             if args.replay:
-                rounds = replay_rounds(trainer, data, obs, act, y, y_true, cfg.reward_batch)
+                rounds = replay_rounds(trainer, data, obs, act, y, y_true, int(run_cfg["query"]["per_round"]))
                 stats = rounds[-1]
             else:
                 data.add(obs, act, y, y_true)

@@ -38,20 +38,23 @@ from pathlib import Path
 import numpy as np
 from _common import ROOT, emit
 
+from trend_core.config import RENAMED, migrate_stored
+from trend_core.tasks import PAPER_TASKS
+
 METHODS: dict[str, list[str]] = {
-    "trend": ["reward.selector=tri", "bc.enabled=true"],
-    "pebble": ["reward.selector=none", "bc.enabled=true"],
-    "rime": ["reward.selector=rime", "bc.enabled=true"],
-    "self": ["reward.selector=self", "bc.enabled=true"],
-    "trend-nodemo": ["reward.selector=tri", "bc.enabled=false"],
+    "trend": ["selection.method=tri", "bc.enabled=true"],
+    "pebble": ["selection.method=none", "bc.enabled=true"],
+    "rime": ["selection.method=rime", "bc.enabled=true"],
+    "self": ["selection.method=self", "bc.enabled=true"],
+    "trend-nodemo": ["selection.method=tri", "bc.enabled=false"],
     "bc": ["train.online=false"],
     "oracle": ["train.oracle_reward=true", "bc.enabled=true"],
 }
 
 # The 20k-step protocol of the earlier README table (kept so those figures stay reproducible).
 CPU_20K = ["train.torch_threads=1", "train.eval_every=2500", "sac.seed_steps=5000",
-           "reward.num_interact=2500", "reward.reward_batch=200", "reward.max_feedback=1200",
-           "sac.init_temperature=0.01", "reward.reinit_each_round=true", "reward.warmup_epochs=10"]
+           "query.interval_steps=2500", "query.per_round=200", "query.budget=1200",
+           "sac.init_temperature=0.01", "reward.reinit_each_round=true", "selection.keep_rate_warmup_epochs=10"]
 
 CALIB = [*CPU_20K, "train.eval_every=5000", "train.checkpoint_every=10000", "train.checkpoint_keep=10"]
 
@@ -77,18 +80,18 @@ PROTOCOLS = {
     # every demo row (with or without the demos in the critic's batch) and success fell to 0%.
     "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2, 3, 4],
             "methods": ["trend", "pebble", "oracle", "bc"], "steps": 100_000, "parallel": 2, "final_episodes": 100,
-            "set": [*CALIB, "reward.num_interact=10000", "reward.reward_batch=400", "reward.max_feedback=4000",
-                    "reward.epochs=20", "reward.warmup_epochs=5"]},
+            "set": [*CALIB, "query.interval_steps=10000", "query.per_round=400", "query.budget=4000",
+                    "reward.epochs=20", "selection.keep_rate_warmup_epochs=5"]},
     # The paper's settings as far as it states them (PEBBLE's otherwise): 1M steps, batch 512, fp32,
     # 100 queries every 5k steps; all three tasks and noise levels, five seeds.
-    "gpu": {"config": "configs/button-press.toml", "tasks": ["button-press-v3", "drawer-open-v3", "hammer-v3"],
+    "gpu": {"config": "configs/button-press.toml", "tasks": list(PAPER_TASKS),
             "eps": [0.2, 0.3, 0.4], "seeds": [0, 1, 2, 3, 4], "methods": list(METHODS), "steps": 1_000_000,
             "parallel": 4, "final_episodes": 100, "set": ["train.device=cuda"]},
     "quick": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0],
               "methods": ["trend", "pebble", "bc"], "steps": 1000, "parallel": 2, "final_episodes": 3,
               "set": ["train.torch_threads=1", "env.episode_length=250", "train.eval_every=500",
-                      "train.eval_episodes=2", "sac.seed_steps=250", "reward.num_interact=250",
-                      "reward.reward_batch=20",
+                      "train.eval_episodes=2", "sac.seed_steps=250", "query.interval_steps=250",
+                      "query.per_round=20",
                       "bc.pretrain_steps=200", "sac.batch_size=64"]},
 }
 
@@ -114,7 +117,7 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
     record_path = run_dir / RUN_RECORD
     done = json.loads(record_path.read_text()) if record_path.exists() else None
     want = resolved_config(ROOT / config, sets, steps)
-    same = done is not None and (done.get("config") == want if "config" in done else done.get("args") == args[3:])
+    same = done is not None and recorded_config(done) == want
     if not same or done.get("rc") != 0:
         t0 = time.time()
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -144,12 +147,43 @@ def resolved_config(config: Path, sets: list[str], steps: int) -> dict:
     return cfg.model_dump(mode="json")
 
 
+def as_today(stored: dict) -> dict | None:
+    """A finished run's recorded config as today's code resolves it: renamed keys moved, keys added
+    since filled with their defaults (every option added later is off by default, so an older run ran
+    with exactly that). None if it no longer validates (a setting was removed)."""
+    from pydantic import ValidationError
+
+    from services.config import ServiceConfig
+
+    try:
+        return ServiceConfig.model_validate(migrate_stored(stored)).model_dump(mode="json")
+    except ValidationError:
+        return None
+
+
+def recorded_config(done: dict) -> dict | None:
+    """The config a finished run's record says it ran with, as today's code resolves it. Records
+    older than the "config" field hold the command's arguments: their --set items are resolved again
+    (under today's key names) against the config file they name."""
+    if "config" in done:
+        return as_today(done["config"])
+    args = done.get("args") or []
+    try:
+        config = ROOT / "configs" / Path(args[args.index("-c") + 1]).name  # today's copy of the file
+        steps = int(args[args.index("--steps") + 1])
+    except (ValueError, IndexError):
+        return None
+    sets = [args[i + 1] for i, a in enumerate(args[:-1]) if a == "--set"]
+    sets = [f"{RENAMED.get(k, k)}={v}" for k, _, v in (item.partition("=") for item in sets)]
+    return resolved_config(config, sets, steps)
+
+
 def method_extras(method: str, sets: list[str]) -> list[str]:
     """Settings a method's own paper prescribes that depend on the protocol: RIME ramps its reward
     learning rate over the first third of the feedback budget and stops early on its own targets."""
     if method != "rime":
         return []
-    budgets = [int(s.split("=", 1)[1]) for s in sets if s.startswith("reward.max_feedback=")]
+    budgets = [int(s.split("=", 1)[1]) for s in sets if s.startswith("query.budget=")]
     budget = budgets[-1] if budgets else 20_000
     return [f"reward.lr_warmup_labels={max(1, budget // 3)}", "reward.early_stop_on=selected"]
 
@@ -210,7 +244,7 @@ def summarise(run: dict, budgets: list[int]) -> dict:
             "labels": int(rounds[-1]["labels_total"]) if rounds else 0,
             "env_steps": int(trains[-1]["env_steps"]) if trains else (int(steps[-1]) if len(steps) else 0),
             "reward_true_pair_acc_last": rounds[-1].get("reward_true_pair_acc") if rounds else None,
-            "config": data["config"], "provenance": data["provenance"]}  # what the run was produced with
+            "config": migrate_stored(data["config"]), "provenance": data["provenance"]}  # what it ran with
 
 
 def _metrics(run_dir: Path) -> list[dict]:

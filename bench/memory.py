@@ -61,7 +61,7 @@ def main() -> None:
             seg.physics = RawPhysics(encode_segment(Segment(**{**seg.__dict__, "physics": phys}), "r", "x")
                                      .physics.SerializeToString())
             lrn.pool.add(seg)
-    k = cfg.reward.max_feedback
+    k = cfg.query.budget
     lrn.prefs.add(rng.standard_normal((k, 2, h, 39), dtype=np.float32),
                   rng.uniform(-1, 1, (k, 2, h, 4)).astype(np.float32), np.zeros(k, np.float32))
     full = rss_gb()

@@ -17,15 +17,17 @@ import numpy as np
 import torch
 from _common import emit
 
-from trend_core.config import RewardConfig
+from trend_core.config import RewardConfig, SelectionConfig
 from trend_core.reward import RewardEnsemble
 from trend_core.reward_training import PreferenceDataset, RewardTrainer
 
 
-def epoch_time(data: PreferenceDataset, epochs: int, **cfg) -> float:
-    rc = RewardConfig(early_stop_acc=1.0, **cfg)
+def epoch_time(data: PreferenceDataset, epochs: int, method: str, peer_losses: str = "cached",
+               bf16: bool = False) -> float:
+    rc = RewardConfig(early_stop_acc=1.0, bf16=bf16)
     ens = RewardEnsemble(39, 4, 3, rc.hidden, rc.layers, seed=0)
-    tr = RewardTrainer(ens, rc, torch.device("cpu"), seed=0)
+    sel = SelectionConfig(method=method, peer_losses=peer_losses)
+    tr = RewardTrainer(ens, rc, sel, torch.device("cpu"), seed=0)
     tr.train_epoch(data, 0)  # the first epoch fills the cache (and warms up the allocator)
     t = time.perf_counter()
     for e in range(1, epochs + 1):
@@ -45,9 +47,9 @@ def main() -> None:
     data = PreferenceDataset(39, 4, 50, pairs)
     data.add(rng.standard_normal((pairs, 2, 50, 39)).astype(np.float32),
              rng.uniform(-1, 1, (pairs, 2, 50, 4)).astype(np.float32), (rng.random(pairs) < 0.5).astype(np.float32))
-    plain = epoch_time(data, epochs, selector="none", bf16=args.bf16)
-    tri = epoch_time(data, epochs, selector="tri", bf16=args.bf16)
-    fresh = epoch_time(data, epochs, selector="tri", peer_losses="fresh", bf16=args.bf16)
+    plain = epoch_time(data, epochs, method="none", bf16=args.bf16)
+    tri = epoch_time(data, epochs, method="tri", bf16=args.bf16)
+    fresh = epoch_time(data, epochs, method="tri", peer_losses="fresh", bf16=args.bf16)
     print(f"epoch over {pairs} pairs: plain ensemble {plain:.2f}s | tri (cached peers) {tri:.2f}s | "
           f"tri (fresh peers) {fresh:.2f}s")
     emit({"bench": "reward", "pairs": pairs, "plain_epoch_s": plain, "tri_epoch_s": tri, "tri_fresh_epoch_s": fresh,

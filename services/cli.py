@@ -224,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     def common(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--config", "-c", help="TOML config file (configs/*.toml)")
         sp.add_argument("--set", action="append", metavar="KEY=VALUE",
-                        help="override a config key, e.g. --set reward.selector=none (repeatable)")
+                        help="override a config key, e.g. --set selection.method=none (repeatable)")
 
     t = sub.add_parser("train", help="in-process reference loop: env + scripted teacher + learner")
     common(t)
@@ -287,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="learning curves and clean-label ratio of one or more runs")
     pl.add_argument("runs", nargs="+", help="run folders")
     pl.add_argument("--out", default="plot.png")
-    pl.add_argument("--group-by", default="run", help="config key that names a curve (run, reward.selector, ...)")
+    pl.add_argument("--group-by", default="run", help="config key that names a curve (run, selection.method, ...)")
     pl.set_defaults(func=cmd_plot)
 
     lb = sub.add_parser("labels", help="a run's labels as a Parquet dataset: export, or import into a new run")

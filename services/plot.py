@@ -10,7 +10,11 @@ import numpy as np
 
 
 def _config_value(cfg: dict, dotted: str):
-    node = cfg
+    from trend_core.config import RENAMED, ConfigError, migrate_stored
+
+    if dotted in RENAMED:
+        raise ConfigError(f"config key '{dotted}' was renamed '{RENAMED[dotted]}'")
+    node = migrate_stored(cfg)  # an older run's config under today's names
     for part in dotted.split("."):
         node = node[part]
     return node

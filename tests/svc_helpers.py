@@ -14,11 +14,12 @@ run = "{run}"
 episode_length = 100
 [reward]
 hidden = 32
-num_interact = 200
-reward_batch = 20
-max_feedback = {max_feedback}
 segment_length = 20
 epochs = 2
+[query]
+interval_steps = 200
+per_round = 20
+budget = {max_feedback}
 [sac]
 batch_size = 32
 hidden = 32

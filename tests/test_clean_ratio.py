@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from trend_core.config import RewardConfig
+from trend_core.config import RewardConfig, SelectionConfig
 from trend_core.reward import RewardEnsemble
 from trend_core.reward_training import PreferenceDataset, RewardTrainer
 
@@ -25,10 +25,10 @@ def _noisy_data(n: int, eps: float, seed: int = 0) -> tuple[PreferenceDataset, f
 
 
 def _trainer(selector: str, epochs: int, warmup: int = 0) -> RewardTrainer:
-    cfg = RewardConfig(hidden=32, layers=2, batch_size=64, epochs=epochs, selector=selector,
-                       warmup_epochs=warmup, early_stop_acc=1.0, lr=1e-3)
+    cfg = RewardConfig(hidden=32, layers=2, batch_size=64, epochs=epochs, early_stop_acc=1.0, lr=1e-3)
+    sel = SelectionConfig(method=selector, keep_rate_warmup_epochs=warmup)
     torch.manual_seed(0)
-    return RewardTrainer(RewardEnsemble(OBS, ACT, 3, 32, 2, seed=0), cfg, torch.device("cpu"), seed=0)
+    return RewardTrainer(RewardEnsemble(OBS, ACT, 3, 32, 2, seed=0), cfg, sel, torch.device("cpu"), seed=0)
 
 
 def test_training_on_every_pair_reports_the_datasets_own_clean_share():

@@ -11,7 +11,7 @@ OBS, ACT, H = 6, 2, 10
 
 def _learner(oracle: bool) -> TrendLearner:
     cfg = load_config(environ={}, overrides={
-        "reward": {"hidden": 16, "segment_length": H, "reward_batch": 4},
+        "reward": {"hidden": 16, "segment_length": H}, "query": {"per_round": 4},
         "sac": {"hidden": 16, "batch_size": 8, "seed_steps": 20}, "bc": {"enabled": False},
         "train": {"device": "cpu", "oracle_reward": oracle}})
     return TrendLearner(cfg, OBS, ACT)

@@ -33,14 +33,14 @@ def test_trend_up_with_one_lockstep_actor_matches_trend_train(tmp_path):
     tr.close()
 
     # The schedule is the same (TrendLearner's, in both): one update per env step after the seed
-    # steps, a round every num_interact steps counted from the step the last one was asked at, with
-    # reward_batch queries each, none at the very last step.
+    # steps, a round every query.interval_steps counted from the step the last one was asked at, with
+    # query.per_round queries each, none at the very last step.
     assert up["env_steps"] == summary["env_steps"] == STEPS
     assert up["updates"] == summary["updates"] == STEPS - cfg.sac.seed_steps
     assert up["labels"] == summary["labels"]
     rounds_up, rounds_train = metrics(la.run_dir, "reward"), RunFolder(tmp_path / "train").read_metrics("reward")
     asked_train = [r["asked_at"] for r in rounds_train]
-    assert asked_train == list(range(cfg.sac.seed_steps, STEPS, cfg.reward.num_interact))
+    assert asked_train == list(range(cfg.sac.seed_steps, STEPS, cfg.query.interval_steps))
     assert [r["asked_at"] for r in rounds_up] == asked_train
     assert [r["labels_total"] for r in rounds_up] == [r["labels_total"] for r in rounds_train]
     # Both evaluate the final policy, on the same env seed and episode count.

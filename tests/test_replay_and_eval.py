@@ -21,8 +21,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 TINY = {
     "env": {"episode_length": 100},
-    "reward": {"hidden": 32, "num_interact": 100, "reward_batch": 20, "max_feedback": 80, "segment_length": 20,
-               "epochs": 4, "warmup_epochs": 2, "reinit_each_round": True, "batch_size": 16},
+    "reward": {"hidden": 32, "segment_length": 20, "epochs": 4, "reinit_each_round": True, "batch_size": 16},
+    "query": {"interval_steps": 100, "per_round": 20, "budget": 80},
+    "selection": {"keep_rate_warmup_epochs": 2},
     "sac": {"batch_size": 32, "hidden": 32, "seed_steps": 100},
     "bc": {"pretrain_steps": 30},
     "train": {"total_steps": 500, "eval_every": 500, "eval_episodes": 1, "checkpoint_every": 500,

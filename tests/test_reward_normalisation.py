@@ -1,4 +1,4 @@
-"""reward.normalize = "std": SAC sees r_hat rescaled to unit std over replay; the ranking is kept."""
+"""sac.reward_normalize = "std": SAC sees r_hat rescaled to unit std over replay; the ranking is kept."""
 
 import numpy as np
 import pytest
@@ -12,9 +12,9 @@ OBS, ACT, H = 6, 2, 10
 
 def _learner(normalize: str) -> TrendLearner:
     cfg = load_config(environ={}, overrides={
-        "reward": {"hidden": 16, "segment_length": H, "reward_batch": 8, "max_feedback": 64, "epochs": 2,
-                   "normalize": normalize},
-        "sac": {"hidden": 16, "batch_size": 8, "seed_steps": 0}, "bc": {"enabled": False},
+        "reward": {"hidden": 16, "segment_length": H, "epochs": 2}, "query": {"per_round": 8, "budget": 64},
+        "sac": {"hidden": 16, "batch_size": 8, "seed_steps": 0, "reward_normalize": normalize},
+        "bc": {"enabled": False},
         "train": {"device": "cpu"}})
     return TrendLearner(cfg, OBS, ACT)
 

@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from trend_core.config import RewardConfig
+from trend_core.config import RewardConfig, SelectionConfig
 from trend_core.reward import RewardEnsemble
 from trend_core.reward_training import PreferenceDataset, RewardTrainer
 
@@ -21,10 +21,10 @@ def _data(n: int = 64, seed: int = 0) -> PreferenceDataset:
 
 
 def _trainer(reinit: bool, warmup: int = 0) -> RewardTrainer:
-    cfg = RewardConfig(hidden=16, batch_size=16, epochs=2, selector="tri", reinit_each_round=reinit,
-                       warmup_epochs=warmup, early_stop_acc=1.0)
+    cfg = RewardConfig(hidden=16, batch_size=16, epochs=2, reinit_each_round=reinit, early_stop_acc=1.0)
+    sel = SelectionConfig(method="tri", keep_rate_warmup_epochs=warmup)
     ens = RewardEnsemble(OBS, ACT, 3, 16, 2, seed=0)
-    return RewardTrainer(ens, cfg, torch.device("cpu"), seed=0)
+    return RewardTrainer(ens, cfg, sel, torch.device("cpu"), seed=0)
 
 
 def _weights(t: RewardTrainer) -> list[torch.Tensor]:

@@ -26,10 +26,11 @@ task = "{TASK}"
 episode_length = {EPISODE}
 [reward]
 hidden = 32
-num_interact = 120
-reward_batch = 10
 segment_length = 20
 epochs = 2
+[query]
+interval_steps = 120
+per_round = 10
 [sac]
 batch_size = 32
 hidden = 32

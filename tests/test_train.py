@@ -12,8 +12,8 @@ from trend_core.runfolder import RunFolder
 
 TINY = {
     "env": {"episode_length": 100},
-    "reward": {"hidden": 32, "num_interact": 200, "reward_batch": 20, "max_feedback": 200,
-               "segment_length": 20, "epochs": 3},
+    "reward": {"hidden": 32, "segment_length": 20, "epochs": 3},
+    "query": {"interval_steps": 200, "per_round": 20, "budget": 200},
     "sac": {"batch_size": 32, "hidden": 32, "seed_steps": 100},
     "bc": {"pretrain_steps": 30},
     "train": {"total_steps": 400, "eval_every": 200, "eval_episodes": 1, "checkpoint_every": 200,
@@ -34,10 +34,11 @@ def test_trend_train_cli_finishes_and_writes_metrics_and_a_checkpoint(tmp_path, 
 episode_length = 100
 [reward]
 hidden = 32
-num_interact = 200
-reward_batch = 20
 segment_length = 20
 epochs = 2
+[query]
+interval_steps = 200
+per_round = 20
 [sac]
 batch_size = 32
 hidden = 32
@@ -61,7 +62,7 @@ checkpoint_every = 200
     assert all(0 <= r["clean_ratio"] <= 1 and 0 <= r["clean_ratio_last_epoch"] <= 1 for r in rounds)
     assert folder.latest_checkpoint() is not None
     assert (run / "eval.csv").read_text().startswith("env_steps,success_rate,mean_return")
-    assert json.loads((run / "config.json").read_text())["reward"]["num_interact"] == 200
+    assert json.loads((run / "config.json").read_text())["query"]["interval_steps"] == 200
 
 
 @pytest.mark.slow

@@ -28,7 +28,7 @@ def test_trend_up_set_keys_take_effect_in_learner_labeller_and_actor(tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl", "TREND_TEACHER__EPS": "0.0"}
     cmd = [sys.executable, "-m", "services.cli", "up", "-c", str(conf), "--run-dir", str(run), "--actors", "1",
            "--steps", "500", "--no-progress",
-           "--set", "reward.reward_batch=7",          # the learner asks 7 queries a round (the file says 20)
+           "--set", "query.per_round=7",              # the learner asks 7 queries a round (the file says 20)
            "--set", "teacher.eps=1.0",                # the labeller flips every label
            "--set", "actor.record_physics=false"]     # actors send no physics state
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
@@ -53,10 +53,10 @@ def test_trend_up_set_keys_take_effect_in_learner_labeller_and_actor(tmp_path):
 
     # the resolved config in the run folder, and each process's own record of what it ran with
     resolved = json.loads((run / "config.resolved.json").read_text())
-    assert resolved["teacher"]["eps"] == 1.0 and resolved["reward"]["reward_batch"] == 7
+    assert resolved["teacher"]["eps"] == 1.0 and resolved["query"]["per_round"] == 7
     for name in ("learner", "labeller", "actor-0", "eval-0"):
         eff = json.loads((run / "config" / f"{name}.json").read_text())
-        assert (eff["teacher"]["eps"], eff["reward"]["reward_batch"], eff["actor"]["record_physics"]) == (1.0, 7, False)
+        assert (eff["teacher"]["eps"], eff["query"]["per_round"], eff["actor"]["record_physics"]) == (1.0, 7, False)
     assert json.loads((run / "config" / "eval-0.json").read_text())["actor"]["role"] == "eval"
 
 

@@ -48,32 +48,14 @@ class DemoConfig(_Section):
 
 
 class RewardConfig(_Section):
+    """The reward model r_hat (an ensemble, the paper's psi_1..3) and how each round trains it."""
+
     ensemble_size: int = Field(3, ge=1, le=8)
     hidden: int = Field(256, ge=8)
     layers: int = Field(3, ge=1)
     lr: float = Field(3e-4, gt=0)
     batch_size: int = Field(128, ge=2)  # pairs per minibatch
-    selector: Literal["tri", "self", "none", "rime"] = "tri"
-    gamma: float = Field(0.6, gt=0, le=1)  # selection rate of tri/self
-    # Options beyond the paper, off by default (bench/denoise.py compares them):
-    warmup_epochs: int = Field(0, ge=0)  # ramp the keep-rate from 1 to gamma over this many epochs
-    gamma_auto: bool = False  # keep-rate = 1 - (noise rate estimated from the peers' disagreement)
-    gamma_min: float = Field(0.5, gt=0, le=1)  # floor of the estimated keep-rate
-    keep_threshold: float | None = Field(None, gt=0, lt=1)  # keep a pair iff its peer gives its label
-    # at least this probability (instead of the fixed gamma share): hard, close pairs stay in
-    holdout: bool = False  # tri: each pair is judged by the one model that never trains on it
-    # (pair i belongs to fold i mod K; model k trains on the other folds, selected by their judge)
-    agree: bool = False  # tri: keep a pair only if the peer and the third model both rank it small-loss
-    flip_confident: float | None = Field(None, gt=0.5, lt=1)  # flip a pair both others reject this surely
-    rime_alpha: float = 0.5  # RIME: tau_lower = -ln(rho) + alpha*rho + beta_t * s
-    rime_beta_max: float = 3.0
-    rime_beta_min: float = 1.0
-    rime_beta_decay_rounds: int = 30
-    rime_flip_tau: float = 1e-3  # RIME: flip when KL > -ln(tau)
-    num_interact: int = Field(5000, ge=1)  # env steps between reward rounds
-    reward_batch: int = Field(100, ge=1)  # queries per round
-    max_feedback: int = Field(20_000, ge=0)  # total query budget of a run
-    epochs: int = Field(10, ge=1)  # reward_update: epochs per round
+    epochs: int = Field(10, ge=1)  # PEBBLE's reward_update: epochs per round
     early_stop_acc: float = Field(0.97, gt=0, le=1)
     # What the early stop measures: accuracy against the given labels (PEBBLE), or against the
     # targets the selector actually trained on (RIME: selected pairs, flips applied).
@@ -83,23 +65,50 @@ class RewardConfig(_Section):
     lr_warmup_labels: int | None = Field(None, ge=1)
     segment_length: int = Field(50, ge=2, le=500)
     bf16: bool = False  # bf16 autocast for reward training (CPU/GPU)
+    # Beyond the paper: start every round from freshly initialised models (new seeds per round) and
+    # train on all labels so far. Models carried across rounds select the pairs that agree with what
+    # they already learned; fresh ones (with selection.keep_rate_warmup_epochs) judge each round anew.
+    reinit_each_round: bool = False
+
+
+class RimeConfig(_Section):
+    """RIME's bound and flip rule (Cheng et al. 2024): tau_lower = -ln(rho) + alpha*rho + beta_t * s_KL."""
+
+    alpha: float = 0.5
+    beta_max: float = 3.0  # beta_t decays linearly from beta_max to beta_min over beta_decay_rounds
+    beta_min: float = 1.0
+    beta_decay_rounds: int = Field(30, ge=1)
+    flip_tau: float = Field(1e-3, gt=0, lt=1)  # flip a label when its KL exceeds -ln(flip_tau)
+
+
+class SelectionConfig(_Section):
+    """Which labelled pairs each reward model trains on (tri-teaching, eqs. 3-5, and its baselines)."""
+
+    method: Literal["tri", "self", "none", "rime"] = "tri"
+    keep_rate: float = Field(0.6, gt=0, le=1)  # the paper's gamma: share of small-loss pairs kept (tri/self)
+    # Options beyond the paper, off by default (bench/denoise.py compares them):
+    keep_rate_warmup_epochs: int = Field(0, ge=0)  # ramp the keep-rate from 1 to keep_rate (co-teaching)
+    keep_rate_auto: bool = False  # keep-rate = 1 - (noise rate estimated from the peers' disagreement)
+    keep_rate_min: float = Field(0.5, gt=0, le=1)  # floor of the estimated keep-rate
+    keep_threshold: float | None = Field(None, gt=0, lt=1)  # keep a pair iff its peer gives its label
+    # at least this probability (instead of the fixed keep_rate share): hard, close pairs stay in
+    holdout: bool = False  # tri: each pair is judged by the one model that never trains on it
+    # (pair i belongs to fold i mod K; model k trains on the other folds, selected by their judge)
+    agree: bool = False  # tri: keep a pair only if the peer and the third model both rank it small-loss
+    flip_confident: float | None = Field(None, gt=0.5, lt=1)  # flip a pair both others reject this surely
     # Peer losses for selection: "cached" reuses each model's prediction from its own last pass over
     # the pair (at most one epoch old; costs nothing), "fresh" runs the peers on every minibatch
     # (one extra forward per model and step, ~1.3x the epoch time).
     peer_losses: Literal["cached", "fresh"] = "cached"
-    # What SAC sees: "std" rescales r_hat to unit standard deviation over the replay buffer at each
-    # relabel (beyond the paper). A Bradley-Terry model trained on noisy labels learns a small reward
-    # scale (std ~0.03 per step at eps = 0.4, ~0.2 at eps = 0), so SAC's entropy bonus outweighs it and
-    # the policy turns random; the scale carries no preference information, so it is removed.
-    # "none" feeds r_hat as is (PEBBLE).
-    normalize: Literal["none", "std"] = "none"
-    # Beyond the paper: start every round from freshly initialised models (new seeds per round) and
-    # train on all labels so far. Models carried across rounds select the pairs that agree with what
-    # they already learned; fresh ones (with warmup_epochs) judge each round's data anew.
-    reinit_each_round: bool = False
+    rime: RimeConfig = RimeConfig()
 
 
 class QueryConfig(_Section):
+    """What the labeller is asked, when and how much (PEBBLE's names in the comments)."""
+
+    interval_steps: int = Field(5000, ge=1)  # env steps between reward rounds (num_interact)
+    per_round: int = Field(100, ge=1)  # queries asked a round (reward_batch)
+    budget: int = Field(20_000, ge=0)  # queries a run may ask in all (max_feedback)
     sampling: Literal["disagreement", "uniform"] = "disagreement"
     candidate_multiplier: int = Field(10, ge=1)
     pool_episodes: int = Field(100, ge=1)  # segment pool keeps the last N episodes
@@ -134,6 +143,12 @@ class SACConfig(_Section):
     updates_per_step: float = Field(1.0, gt=0)
     replay_capacity: int = Field(1_000_000, ge=1000)
     bf16: bool = False  # bf16 autocast for SAC updates
+    # What SAC sees: "std" rescales r_hat to unit standard deviation over the replay buffer at each
+    # relabel (beyond the paper). A Bradley-Terry model trained on noisy labels learns a small reward
+    # scale (std ~0.03 per step at eps = 0.4, ~0.2 at eps = 0), so SAC's entropy bonus outweighs it and
+    # the policy turns random; the scale carries no preference information, so it is removed.
+    # "none" feeds r_hat as is (PEBBLE).
+    reward_normalize: Literal["none", "std"] = "none"
     # Beyond the paper (off): LayerNorm after every hidden layer of both critics (RLPD, Ball et al.
     # 2023), which bounds Q's growth when the critic is trained on few or off-distribution samples.
     critic_layernorm: bool = False
@@ -155,9 +170,11 @@ class BCConfig(_Section):
     pretrain_lr: float = Field(1e-3, gt=0)
     pretrain_batch: int = Field(256, ge=1)
     lambda_bc: float = Field(4.0, ge=0)  # regulariser weight; 0 turns the online BC term off
-    alpha_start: float = Field(0.5, ge=0, lt=1)  # share of each SAC batch drawn from demos
-    alpha_end: float = Field(0.25, ge=0, lt=1)
-    alpha_decay_steps: int = Field(50_000, ge=1)
+    # The paper's alpha(t): the share of each SAC batch drawn from the demos (the BC term's batch),
+    # decaying linearly from demo_share_start to demo_share_end over demo_share_decay_steps env steps.
+    demo_share_start: float = Field(0.5, ge=0, lt=1)
+    demo_share_end: float = Field(0.25, ge=0, lt=1)
+    demo_share_decay_steps: int = Field(50_000, ge=1)
     # Paper is silent on whether demo transitions also train the critic. Default: no, the
     # critic sees only replay data and demos act purely as the actor's BC regulariser.
     expert_in_critic: bool = False
@@ -212,6 +229,7 @@ class TrendConfig(_Section):
     env: EnvConfig = EnvConfig()
     demos: DemoConfig = DemoConfig()
     reward: RewardConfig = RewardConfig()
+    selection: SelectionConfig = SelectionConfig()
     query: QueryConfig = QueryConfig()
     teacher: TeacherConfig = TeacherConfig()
     sac: SACConfig = SACConfig()
@@ -228,6 +246,82 @@ class TrendConfig(_Section):
 
 
 ENV_PREFIX = "TREND_"
+
+# Keys that moved (old dotted name -> new). A config file, environment variable or --set that uses
+# an old name is an error naming the new one; a stored resolved config (a run folder's config.json, a
+# checkpoint's, a bench record's) is moved to the new names, so finished runs stay readable.
+RENAMED: dict[str, str] = {
+    "reward.num_interact": "query.interval_steps",
+    "reward.reward_batch": "query.per_round",
+    "reward.max_feedback": "query.budget",
+    "reward.selector": "selection.method",
+    "reward.gamma": "selection.keep_rate",
+    "reward.warmup_epochs": "selection.keep_rate_warmup_epochs",
+    "reward.gamma_auto": "selection.keep_rate_auto",
+    "reward.gamma_min": "selection.keep_rate_min",
+    "reward.keep_threshold": "selection.keep_threshold",
+    "reward.holdout": "selection.holdout",
+    "reward.agree": "selection.agree",
+    "reward.flip_confident": "selection.flip_confident",
+    "reward.peer_losses": "selection.peer_losses",
+    "reward.rime_alpha": "selection.rime.alpha",
+    "reward.rime_beta_max": "selection.rime.beta_max",
+    "reward.rime_beta_min": "selection.rime.beta_min",
+    "reward.rime_beta_decay_rounds": "selection.rime.beta_decay_rounds",
+    "reward.rime_flip_tau": "selection.rime.flip_tau",
+    "reward.normalize": "sac.reward_normalize",
+    "bc.alpha_start": "bc.demo_share_start",
+    "bc.alpha_end": "bc.demo_share_end",
+    "bc.alpha_decay_steps": "bc.demo_share_decay_steps",
+}
+
+
+def _pop_path(tree: dict[str, Any], dotted: str) -> tuple[bool, Any]:
+    *parents, leaf = dotted.split(".")
+    node = tree
+    for part in parents:
+        node = node.get(part) if isinstance(node, dict) else None
+        if not isinstance(node, dict):
+            return False, None
+    return (True, node.pop(leaf)) if leaf in node else (False, None)
+
+
+def _set_path(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    *parents, leaf = dotted.split(".")
+    node = tree
+    for part in parents:
+        node = node.setdefault(part, {})
+    node.setdefault(leaf, value)  # a new-name value already there wins over the old one
+
+
+def renamed_keys(tree: dict[str, Any]) -> list[str]:
+    """The old key names (RENAMED) that ``tree`` still uses."""
+    found = []
+    for old in RENAMED:
+        node: Any = tree
+        for part in old.split("."):
+            node = node.get(part, KeyError) if isinstance(node, dict) else KeyError
+        if node is not KeyError:
+            found.append(old)
+    return found
+
+
+def check_renamed(tree: dict[str, Any], source: str) -> None:
+    """Raise :class:`ConfigError` naming the new name of every old key in ``tree``."""
+    old = renamed_keys(tree)
+    if old:
+        lines = [f"config key '{k}' was renamed '{RENAMED[k]}'" for k in old]
+        raise ConfigError(f"renamed configuration keys ({source}):\n  " + "\n  ".join(lines))
+
+
+def migrate_stored(doc: dict[str, Any]) -> dict[str, Any]:
+    """A stored resolved config with its keys moved to today's names (a deep copy; unknown keys stay)."""
+    out = json.loads(json.dumps(doc))
+    for old, new in RENAMED.items():
+        present, value = _pop_path(out, old)
+        if present:
+            _set_path(out, new, value)
+    return out
 
 
 def _parse_env_value(raw: str) -> Any:
@@ -316,11 +410,19 @@ def load_config(
             raise ConfigError(f"config file {p} must hold a table of sections")
         data.pop("provenance", None)  # a run folder's config.json: what produced it, not a setting
         source = str(p)
+        # A .json file is a resolved config some version of TREND wrote: moved to today's names. A
+        # TOML file is a person's: an old name there is an error that says the new one.
+        if p.suffix == ".json":
+            data = migrate_stored(data)
+        else:
+            check_renamed(data, source)
     env = _env_overrides(dict(os.environ if environ is None else environ))
     if env:
+        check_renamed(env, "environment: TREND_<SECTION>__<KEY>, e.g. TREND_QUERY__BUDGET")
         source += " + environment"
     data = _merge(data, env)
     if overrides:
+        check_renamed(overrides, "--set")
         data = _merge(data, overrides)
     try:
         return model.model_validate(data)

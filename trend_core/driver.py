@@ -1,8 +1,8 @@
 """``trend train``: the in-process reference loop (env + scripted teacher + learner).
 
 One process, one env, lockstep: every env step is followed by ``updates_per_step`` SAC updates
-once learning has started; every ``num_interact`` steps a reward round asks the scripted
-teacher about ``reward_batch`` pairs. It is the yardstick for the distributed service.
+once learning has started; every ``query.interval_steps`` steps a reward round asks the scripted
+teacher about ``query.per_round`` pairs. It is the yardstick for the distributed service.
 """
 
 from __future__ import annotations

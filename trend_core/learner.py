@@ -8,7 +8,7 @@ work over a run:
     repeat: add_segment(...)                       # actors' data, rewards from r_hat
             steps_taken(n)                         # the update ratio: n env steps earn n * ratio updates
             if round_due(): make_queries() -> labels -> add_labels() -> train_reward()
-                            (the next round is due num_interact steps after this one was asked;
+                            (the next round is due query.interval_steps after this one was asked;
                              train_reward relabels the whole replay buffer; round_record() its metrics)
             while updates_owed(): owed_update()    # SAC + lambda_BC * BC, alpha(t) demo share
     until done(): then the final policy is evaluated
@@ -58,12 +58,13 @@ class TrendLearner:
         self.rng = np.random.default_rng(seed)
         rc = cfg.reward
         self.ensemble = RewardEnsemble(obs_dim, act_dim, rc.ensemble_size, rc.hidden, rc.layers, seed).to(self.device)
-        self.reward_trainer = RewardTrainer(self.ensemble, rc, self.device, seed)
+        self.reward_trainer = RewardTrainer(self.ensemble, rc, cfg.selection, self.device, seed)
         torch.manual_seed(seed + 1)
         self.sac = SAC(obs_dim, act_dim, cfg.sac, self.device)
         self.replay = ReplayBuffer(obs_dim, act_dim, cfg.sac.replay_capacity)
         self.pool = SegmentPool(cfg.query.pool_episodes)
-        capacity = max(rc.max_feedback, rc.reward_batch) + rc.reward_batch
+        qc = cfg.query
+        capacity = max(qc.budget, qc.per_round) + qc.per_round
         self.prefs = PreferenceDataset(obs_dim, act_dim, rc.segment_length, capacity)
         self.demos = demos if demos is not None and len(demos) > 0 else None
         self.expert: ReplayBuffer | None = None
@@ -113,7 +114,7 @@ class TrendLearner:
                                     torch.as_tensor(act, device=self.device)).cpu().numpy()
 
     def policy_reward(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
-        """The reward SAC trains on: r_hat, normalised when reward.normalize says so."""
+        """The reward SAC trains on: r_hat, normalised when sac.reward_normalize says so."""
         return self._normalised(self.reward_of(obs, act))
 
     def _normalised(self, r_hat: np.ndarray) -> np.ndarray:
@@ -122,7 +123,7 @@ class TrendLearner:
 
     # ---- preference queries --------------------------------------------------------------
     def feedback_left(self) -> int:
-        return self.cfg.reward.max_feedback - self.queries_asked
+        return self.cfg.query.budget - self.queries_asked
 
     def round_due(self, while_pending: bool = False) -> bool:
         """A reward round is due now. Never at the very last step: its labels could no longer change
@@ -134,8 +135,8 @@ class TrendLearner:
 
     def make_queries(self) -> list[Query]:
         """Pairs to label this round (uniform the first round, disagreement afterwards)."""
-        qc, rc = self.cfg.query, self.cfg.reward
-        n = min(rc.reward_batch, self.feedback_left())
+        qc = self.cfg.query
+        n = min(qc.per_round, self.feedback_left())
         uniform = qc.sampling == "uniform" or (qc.first_round_uniform and self.reward_rounds == 0)
         pairs = sample_queries(self.pool, n, self.rng, None if uniform else self.ensemble, self.device,
                                qc.candidate_multiplier)
@@ -147,7 +148,7 @@ class TrendLearner:
             out.append(q)
         self.queries_asked += len(out)
         # The next round is counted from the step this one was asked at, however long its labels take.
-        self.next_round_at = self.env_steps + rc.num_interact
+        self.next_round_at = self.env_steps + qc.interval_steps
         if self.learning_from is None:
             self.learning_from = self.env_steps
         return out
@@ -201,7 +202,7 @@ class TrendLearner:
         return n
 
     def retry_round(self) -> None:
-        """A round brought no label at all: ask again now rather than num_interact steps on."""
+        """A round brought no label at all: ask again now rather than query.interval_steps on."""
         self.next_round_at = self.env_steps
 
     def train_reward(self) -> RoundStats:
@@ -209,7 +210,7 @@ class TrendLearner:
         stats = self.reward_trainer.train_round(self.prefs)
         self.reward_rounds += 1
         self.replay.relabel(self.reward_of)
-        if self.cfg.reward.normalize == "std" and len(self.replay):
+        if self.cfg.sac.reward_normalize == "std" and len(self.replay):
             r = self.replay.reward[: len(self.replay)]
             self.reward_norm = (float(r.mean()), max(float(r.std()), 1e-6))
             r[:] = self._normalised(r)
@@ -285,9 +286,9 @@ class TrendLearner:
         """The run's env steps are in and every update they earned is made."""
         return self.env_steps >= self.total_steps and self.updates_owed() == 0
 
-    def alpha_demo(self) -> float:
+    def demo_share(self) -> float:
         bc = self.cfg.bc
-        return expert_fraction(self.env_steps, bc.alpha_start, bc.alpha_end, bc.alpha_decay_steps)
+        return expert_fraction(self.env_steps, bc.demo_share_start, bc.demo_share_end, bc.demo_share_decay_steps)
 
     def lambda_bc(self) -> float:
         """lambda_BC now: the paper's constant, or its linear schedule (bc.lambda_bc_end)."""
@@ -301,7 +302,7 @@ class TrendLearner:
         cfg = self.cfg
         bs = cfg.sac.batch_size
         use_bc = self.expert is not None and cfg.bc.lambda_bc > 0
-        n_exp = int(round(self.alpha_demo() * bs)) if use_bc else 0
+        n_exp = int(round(self.demo_share() * bs)) if use_bc else 0
         rb = self.replay.sample(bs - n_exp, self.rng)
         if n_exp:
             eb = self.expert.sample(n_exp, self.rng)

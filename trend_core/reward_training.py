@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from trend_core.config import RewardConfig
+from trend_core.config import RewardConfig, SelectionConfig
 from trend_core.reward import (
     RewardEnsemble,
     binary_preference_loss,
@@ -73,11 +73,13 @@ class RoundStats:
 
 
 class RewardTrainer:
-    def __init__(self, ensemble: RewardEnsemble, cfg: RewardConfig, device: torch.device, seed: int = 0):
+    def __init__(self, ensemble: RewardEnsemble, cfg: RewardConfig, selection: SelectionConfig,
+                 device: torch.device, seed: int = 0):
         self.ensemble = ensemble
         self.cfg = cfg
+        self.selection = selection
         self.device = device
-        self.selector = make_selector(cfg)
+        self.selector = make_selector(selection)
         self.opts = [torch.optim.Adam(m.parameters(), lr=cfg.lr) for m in ensemble.members]
         self.rounds = 0
         self.seed = seed
@@ -169,7 +171,7 @@ class RewardTrainer:
                 probs = own_p.unsqueeze(0).repeat(k_models, 1)
                 for i in needed:
                     cached = self._cache[i, idx]
-                    if self.cfg.peer_losses == "cached" and not np.isnan(cached).any():
+                    if self.selection.peer_losses == "cached" and not np.isnan(cached).any():
                         probs[i] = torch.as_tensor(cached, device=self.device)
                     else:
                         with torch.no_grad(), self._autocast():

@@ -22,9 +22,12 @@ def write_json_atomic(path: Path, obj: Any, indent: int | None = None) -> None:
 
 
 def config_sections(doc: dict, model: type) -> dict:
-    """The keys of a stored config (config.json, a checkpoint's) that ``model`` validates: drops
-    ``provenance`` and, for the core's TrendConfig, the services' own sections."""
-    return {k: v for k, v in doc.items() if k in model.model_fields}
+    """The keys of a stored config (config.json, a checkpoint's) that ``model`` validates, under
+    today's names (an older run's renamed keys are moved): drops ``provenance`` and, for the core's
+    TrendConfig, the services' own sections."""
+    from trend_core.config import migrate_stored
+
+    return {k: v for k, v in migrate_stored(doc).items() if k in model.model_fields}
 
 
 class RunFolder:

@@ -108,6 +108,9 @@ _ROWS: tuple[TaskSpec, ...] = (
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in _ROWS}
 TASK_NAMES: tuple[str, ...] = tuple(TASKS)
+# The paper's three tasks (its Figures 2-5), in its order: the GPU protocol's grid.
+PAPER_TASKS: tuple[str, ...] = ("button-press-v3", "drawer-open-v3", "hammer-v3")
+assert set(PAPER_TASKS) <= set(TASKS)
 
 
 def unknown_task_message(task: object) -> str:

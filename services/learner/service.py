@@ -445,7 +445,7 @@ class LearnerService:
         self.abandoned += abandoned
         if len(lrn.prefs) == 0:
             # Nothing to learn from yet, and nothing can be updated without a reward model: ask
-            # again soon (actors are held at the seed steps meanwhile) rather than after num_interact.
+            # again soon (actors are held at the seed steps meanwhile) rather than after query.interval_steps.
             lrn.retry_round()
             w.skipped(now)
             self.run.log("reward_skipped", env_steps=lrn.env_steps, abandoned=abandoned)

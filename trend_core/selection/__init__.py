@@ -2,7 +2,7 @@
 
 A selector sees, for one minibatch, every model's per-pair loss and prediction and returns a
 keep-mask per model and the target each model trains towards (which changes only when a strategy
-flips labels). Each selector is one module registered by name (``reward.selector``):
+flips labels). Each selector is one module registered by name (``selection.method``):
 
     none   every model on every pair (PEBBLE)                         none.py
     self   each model on its own small-loss pairs (ablation)          small_loss.py
@@ -10,7 +10,7 @@ flips labels). Each selector is one module registered by name (``reward.selector
     rime   pairs whose ensemble KL is below a dynamic bound (RIME)    rime.py
 
 Adding one: a module with a class following :class:`Selector`, decorated with ``@register("name")``,
-imported below, and the name added to ``reward.selector``'s choices in trend_core/config.py.
+imported below, and the name added to ``selection.method``'s choices in trend_core/config.py.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Any, Protocol
 
 import torch
 
-from trend_core.config import RewardConfig
+from trend_core.config import SelectionConfig
 
 
 @dataclass
@@ -55,7 +55,7 @@ class Selector(Protocol):
 class Stateless:
     """Base of the selectors that keep no state across calls: every hook but the selection is a no-op."""
 
-    def __init__(self, cfg: RewardConfig):
+    def __init__(self, cfg: SelectionConfig):
         self.cfg = cfg
 
     def start_round(self, fresh_models: bool) -> None:
@@ -81,11 +81,11 @@ def register(name: str):
     return deco
 
 
-def make_selector(cfg: RewardConfig) -> Selector:
+def make_selector(cfg: SelectionConfig) -> Selector:
     try:
-        cls = SELECTORS[cfg.selector]
+        cls = SELECTORS[cfg.method]
     except KeyError:
-        raise ValueError(f"unknown selector {cfg.selector!r}; known: {sorted(SELECTORS)}") from None
+        raise ValueError(f"unknown selector {cfg.method!r}; known: {sorted(SELECTORS)}") from None
     return cls(cfg)
 
 

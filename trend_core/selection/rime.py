@@ -8,7 +8,7 @@ its label is small, flip it when the KL says the label is absurd.
 rho is the running max and s the running variance of the trusted pairs' KL (an EMA, updated once
 per pass over the data), beta_t decays linearly per reward round from beta_max to beta_min.
 With fresh models every round (reward.reinit_each_round) the statistics start over with them, and
-during the keep-rate warm-up (reward.warmup_epochs) every pair is trusted and none flipped: models
+during the keep-rate warm-up (selection.keep_rate_warmup_epochs) every pair is trusted and none flipped: models
 that have learned nothing yet cannot tell a noisy label from a clean one.
 """
 
@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from trend_core.config import RewardConfig
+from trend_core.config import SelectionConfig
 from trend_core.selection import Selection, keep_all, register
 
 KL_MAX0, KL_VAR0 = math.log(2.0), 1.0  # an untrained ensemble says p = 0.5: KL = ln 2 for every pair
@@ -27,7 +27,7 @@ KL_MAX0, KL_VAR0 = math.log(2.0), 1.0  # an untrained ensemble says p = 0.5: KL 
 
 @register("rime")
 class Rime:
-    def __init__(self, cfg: RewardConfig):
+    def __init__(self, cfg: SelectionConfig):
         self.cfg = cfg
         self.rounds = 0
         self.kl_max, self.kl_var = KL_MAX0, KL_VAR0
@@ -50,22 +50,21 @@ class Rime:
         return set(range(num_models))
 
     def beta(self) -> float:
-        c = self.cfg
-        return max(c.rime_beta_min, c.rime_beta_max - (c.rime_beta_max - c.rime_beta_min) * self.rounds
-                   / c.rime_beta_decay_rounds)
+        c = self.cfg.rime
+        return max(c.beta_min, c.beta_max - (c.beta_max - c.beta_min) * self.rounds / c.beta_decay_rounds)
 
     def tau_lower(self) -> float:
         rho = max(self.kl_max, 1e-8)
-        return -math.log(rho) + self.cfg.rime_alpha * rho + min(self.beta() * self.kl_var, 3.0)
+        return -math.log(rho) + self.cfg.rime.alpha * rho + min(self.beta() * self.kl_var, 3.0)
 
     def select(self, losses: torch.Tensor, probs: torch.Tensor, y: torch.Tensor, epoch: int,
                fold: torch.Tensor | None = None) -> Selection:
-        if epoch < self.cfg.warmup_epochs:
+        if epoch < self.cfg.keep_rate_warmup_epochs:
             return keep_all(losses, y)
         p = probs.mean(0).clamp(1e-6, 1 - 1e-6)
         kl = -(y * torch.log(p) + (1 - y) * torch.log(1 - p))
         trusted = kl < self.tau_lower()
-        flip = (kl > -math.log(self.cfg.rime_flip_tau)) & (y != 0.5)
+        flip = (kl > -math.log(self.cfg.rime.flip_tau)) & (y != 0.5)
         if trusted.any():
             self._epoch_kl.append(kl[trusted].detach().float())
         target = y.unsqueeze(0).expand(losses.shape[0], -1).clone()

@@ -4,7 +4,7 @@
     (k, j) in {(2,1), (3,2), (1,3)}   (1-indexed; 0-indexed: peer(k) = (k - 1) mod K)
 
 and model k steps on D_{k<-j} only; self-teaching gives model k its own small-loss pairs. The
-options beyond the paper (reward.warmup_epochs, gamma_auto, keep_threshold, holdout, agree,
+options beyond the paper (selection.keep_rate_warmup_epochs, keep_rate_auto, keep_threshold, holdout, agree,
 flip_confident) are compared in bench/denoise.py.
 """
 
@@ -31,16 +31,16 @@ class SmallLoss(Stateless):
 
     def keep_rate(self, epoch: int, probs: torch.Tensor | None = None, y: torch.Tensor | None = None) -> float:
         """Selection rate for this epoch: gamma, optionally estimated, ramped from 1 (co-teaching)."""
-        gamma = self.cfg.gamma
-        if self.cfg.gamma_auto and probs is not None and y is not None:
-            gamma = max(self.cfg.gamma_min, 1.0 - estimate_noise_rate(probs, y))
-        if self.cfg.warmup_epochs > 0:  # (not 1 - 1 * (1 - gamma): that can round across a ceil)
-            gamma = 1.0 - warmup_ramp(epoch, self.cfg.warmup_epochs) * (1.0 - gamma)
+        gamma = self.cfg.keep_rate
+        if self.cfg.keep_rate_auto and probs is not None and y is not None:
+            gamma = max(self.cfg.keep_rate_min, 1.0 - estimate_noise_rate(probs, y))
+        if self.cfg.keep_rate_warmup_epochs > 0:  # (not 1 - 1 * (1 - gamma): that can round across a ceil)
+            gamma = 1.0 - warmup_ramp(epoch, self.cfg.keep_rate_warmup_epochs) * (1.0 - gamma)
         return gamma
 
     def small(self, losses: torch.Tensor, probs: torch.Tensor, y: torch.Tensor, epoch: int) -> torch.Tensor:
         """small[j]: the pairs model j ranks small-loss."""
-        if self.cfg.keep_threshold is not None and epoch >= self.cfg.warmup_epochs:
+        if self.cfg.keep_threshold is not None and epoch >= self.cfg.keep_rate_warmup_epochs:
             # Keep what the model does not confidently contradict: loss < -ln(p_min).
             return losses < -math.log(self.cfg.keep_threshold)
         return small_loss_mask(losses, self.keep_rate(epoch, probs, y))
@@ -49,7 +49,7 @@ class SmallLoss(Stateless):
 @register("self")
 class SelfTeaching(SmallLoss):
     def inputs_for(self, k: int, num_models: int) -> set[int]:
-        return set(range(num_models)) if self.cfg.gamma_auto else {k}
+        return set(range(num_models)) if self.cfg.keep_rate_auto else {k}
 
     def select(self, losses: torch.Tensor, probs: torch.Tensor, y: torch.Tensor, epoch: int,
                fold: torch.Tensor | None = None) -> Selection:
@@ -61,7 +61,7 @@ class SelfTeaching(SmallLoss):
 class TriTeaching(SmallLoss):
     def inputs_for(self, k: int, num_models: int) -> set[int]:
         c = self.cfg
-        if c.agree or c.flip_confident or c.gamma_auto or c.holdout:
+        if c.agree or c.flip_confident or c.keep_rate_auto or c.holdout:
             return set(range(num_models))
         return {k, peer_of(k, num_models)}
 
@@ -99,7 +99,7 @@ class TriTeaching(SmallLoss):
             cand = fold != k
             if not cand.any():
                 continue
-            if self.cfg.keep_threshold is not None and epoch >= self.cfg.warmup_epochs:
+            if self.cfg.keep_threshold is not None and epoch >= self.cfg.keep_rate_warmup_epochs:
                 keep = cand & (judge_loss < -math.log(self.cfg.keep_threshold))
             else:
                 sub = torch.nonzero(cand).flatten()

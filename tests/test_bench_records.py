@@ -1,0 +1,54 @@
+"""bench/learn.py reuses a finished run only when it ran with the settings asked for now, also when
+its record was written before config keys were renamed or new (off-by-default) options added."""
+
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+import learn  # noqa: E402
+
+SETS = ["run=oracle", "env.task=button-press-v3", "teacher.eps=0.4", "train.seed=1",
+        *learn.PROTOCOLS["oracle-calib"]["set"], *learn.METHODS["oracle"]]
+OLD_NAMES = {"query.interval_steps": "reward.num_interact", "query.per_round": "reward.reward_batch",
+             "query.budget": "reward.max_feedback",
+             "selection.keep_rate_warmup_epochs": "reward.warmup_epochs"}
+
+
+def _old_spelling(sets: list[str]) -> list[str]:
+    out = []
+    for item in sets:
+        key, _, value = item.partition("=")
+        out.append(f"{OLD_NAMES.get(key, key)}={value}")
+    return out
+
+
+def _want(sets: list[str] = SETS) -> dict:
+    return learn.resolved_config(ROOT / "configs" / "quickstart.toml", sets, 100_000)
+
+
+def test_a_record_of_old_command_arguments_matches_the_same_run_asked_for_today():
+    args = ["train", "-c", "/elsewhere/configs/quickstart.toml", "--run-dir", "r", "--steps", "100000",
+            "--no-progress"]
+    for item in _old_spelling(SETS):
+        args += ["--set", item]
+    assert any(a.startswith("reward.num_interact=") for a in args)  # the record really is old-style
+    assert learn.recorded_config({"rc": 0, "args": args}) == _want()
+    other = [a if a != "train.seed=1" else "train.seed=2" for a in args]  # another seed: another run
+    assert learn.recorded_config({"rc": 0, "args": other}) != _want()
+
+
+def test_a_recorded_config_with_old_names_and_without_newer_options_matches():
+    cfg = _want()
+    old = {k: dict(v) if isinstance(v, dict) else v for k, v in cfg.items()}
+    q, sel = old.pop("query"), old.pop("selection")
+    old["reward"] |= {"num_interact": q.pop("interval_steps"), "reward_batch": q.pop("per_round"),
+                      "max_feedback": q.pop("budget"), "selector": sel["method"],
+                      "warmup_epochs": sel["keep_rate_warmup_epochs"]}
+    old["query"] = q
+    del old["sac"]["actor_delay_updates"], old["sac"]["reward_normalize"]  # options added later
+    old["reward"]["normalize"] = "none"
+    assert learn.recorded_config({"config": old}) == cfg
+    old["reward"]["warmup_epochs"] = 3
+    assert learn.recorded_config({"config": old}) != cfg
