@@ -231,3 +231,68 @@ def test_actor_delay_keeps_the_actor_and_temperature_still_while_the_critic_lear
     info = sac.update(batch, batch["obs"])  # the fourth update moves the actor too
     assert "actor_loss" in info
     assert not all(torch.equal(a, b) for a, b in zip(actor0, sac.actor.parameters(), strict=True))
+
+
+def _mean_action_after(prior_weight: float) -> tuple[float, float]:
+    """(the policy's mean action on replay states, its value on demo states) after 300 updates against a
+    critic that prefers 0.7, with the BC-pretrained prior at -0.7 and demo states elsewhere."""
+    torch.manual_seed(0)
+    replay_obs = torch.randn(64, 5) + 3.0  # the policy's own states, far from the demo's
+    demo_obs, demo_act = torch.randn(64, 5) - 3.0, torch.full((64, 2), -0.7)
+    sac = SAC(5, 2, SACConfig(hidden=32, layers=2, critic_lr=1e-12, init_temperature=1e-6), torch.device("cpu"))
+    sac.pretrain_bc(torch.cat([replay_obs, demo_obs]), torch.full((128, 2), -0.7), steps=300, lr=1e-3, batch=128)
+    sac.snapshot_prior()
+    sac.critic = _ConstCritic(torch.tensor([0.7, 0.7]))
+    sac.critic_opt = torch.optim.SGD(sac.critic.parameters(), lr=0.0)
+    batch = {"obs": replay_obs, "act": demo_act, "next_obs": replay_obs, "reward": torch.zeros(64),
+             "not_done": torch.ones(64)}
+    for _ in range(300):
+        info = sac.update(batch, replay_obs, demo_obs, demo_act, lambda_bc=4.0, prior_weight=prior_weight)
+    assert ("prior_loss" in info) == (prior_weight > 0)
+    with torch.no_grad():
+        return float(sac.actor.mean_action(replay_obs).mean()), float(sac.actor.mean_action(demo_obs).mean())
+
+
+def test_the_prior_term_holds_the_bc_policy_on_the_policys_own_states():
+    # The demo term holds only the demo's states: without the prior the policy follows the critic to
+    # 0.7 on its own states; with it, it stays near the BC policy's -0.7 there as well.
+    free_replay, free_demo = _mean_action_after(0.0)
+    held_replay, held_demo = _mean_action_after(10.0)
+    assert free_demo < -0.5 and held_demo < -0.5  # the demo term holds the demo states either way
+    assert free_replay > 0.5 and held_replay < -0.3
+
+
+def test_the_prior_is_frozen_saved_and_restored_with_the_agent():
+    torch.manual_seed(0)
+    sac = SAC(5, 2, SACConfig(hidden=16, layers=1), torch.device("cpu"))
+    assert sac.state_dict()["prior"] is None  # off: no prior, nothing extra in the checkpoint
+    sac.snapshot_prior()
+    batch = {"obs": torch.randn(32, 5), "act": torch.rand(32, 2) * 2 - 1, "next_obs": torch.randn(32, 5),
+             "reward": torch.randn(32), "not_done": torch.ones(32)}
+    prior0 = {k: v.clone() for k, v in sac.prior.state_dict().items()}
+    for _ in range(5):
+        sac.update(batch, batch["obs"], prior_weight=1.0)
+    assert all(torch.equal(prior0[k], v) for k, v in sac.prior.state_dict().items())  # never trained
+    other = SAC(5, 2, SACConfig(hidden=16, layers=1), torch.device("cpu"))
+    other.load_state_dict(sac.state_dict())
+    assert all(torch.equal(prior0[k], v) for k, v in other.prior.state_dict().items())
+
+
+def test_the_learner_keeps_a_prior_only_when_the_prior_term_is_on():
+    from trend_core.config import TrendConfig
+    from trend_core.demos import Demos
+    from trend_core.learner import TrendLearner
+
+    rng = np.random.default_rng(0)
+    demo = Demos("button-press-v3", [rng.standard_normal((11, 5)).astype(np.float32)],
+                 [rng.uniform(-1, 1, (10, 2)).astype(np.float32)], [np.zeros(10, np.float32)], [True], [0])
+    for weight, end in ((0.0, None), (2.0, None), (0.0, 1.0)):
+        cfg = TrendConfig.model_validate({"bc": {"prior_weight": weight, "prior_weight_end": end,
+                                                 "prior_decay_steps": 1000, "pretrain_steps": 5},
+                                          "train": {"device": "cpu"}, "sac": {"hidden": 8, "layers": 1},
+                                          "reward": {"hidden": 8, "layers": 1}})
+        lrn = TrendLearner(cfg, 5, 2, demo)
+        lrn.pretrain_bc()
+        assert (lrn.sac.prior is not None) == (weight > 0 or end is not None)
+        lrn.env_steps = 500
+        assert lrn.prior_weight() == pytest.approx(weight if end is None else weight + (end - weight) * 0.5)

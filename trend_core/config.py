@@ -189,6 +189,14 @@ class BCConfig(_Section):
     # lambda_decay_steps env steps (None: constant lambda_bc, the paper's).
     lambda_bc_end: float | None = Field(None, ge=0)
     lambda_decay_steps: int = Field(100_000, ge=1)
+    # Beyond the paper (0: off): prior_weight * E_{s~replay} ||mu(s) - mu_BC(s)||^2, with mu_BC the
+    # BC-pretrained actor, frozen. The demo term holds the policy only on the demo's own states (with
+    # one demo its loss stays ~0.002 while true returns fall from ~280 to ~50 on the policy's own
+    # states); this term holds the BC policy's behaviour where the policy actually goes, until the
+    # critic has data to justify leaving it. Linear to prior_weight_end over prior_decay_steps.
+    prior_weight: float = Field(0.0, ge=0)
+    prior_weight_end: float | None = Field(None, ge=0)
+    prior_decay_steps: int = Field(100_000, ge=1)
 
 
 class TrainConfig(_Section):

@@ -254,6 +254,8 @@ class TrendLearner:
         losses = self.sac.pretrain_bc(torch.as_tensor(t["obs"], device=self.device),
                                       torch.as_tensor(t["act"], device=self.device),
                                       bc.pretrain_steps, bc.pretrain_lr, bc.pretrain_batch, g, progress)
+        if bc.prior_weight > 0 or (bc.prior_weight_end or 0) > 0:
+            self.sac.snapshot_prior()
         self.policy_version += 1
         return losses
 
@@ -297,6 +299,13 @@ class TrendLearner:
             return bc.lambda_bc
         return linear_schedule(self.env_steps, bc.lambda_bc, bc.lambda_bc_end, bc.lambda_decay_steps)
 
+    def prior_weight(self) -> float:
+        """The weight of the pull towards the BC-pretrained policy now (bc.prior_weight, 0: off)."""
+        bc = self.cfg.bc
+        if bc.prior_weight_end is None:
+            return bc.prior_weight
+        return linear_schedule(self.env_steps, bc.prior_weight, bc.prior_weight_end, bc.prior_decay_steps)
+
     def update(self) -> dict[str, torch.Tensor]:
         """One SAC step; with demos, alpha(t) of the batch is demo data for the BC term."""
         cfg = self.cfg
@@ -310,7 +319,7 @@ class TrendLearner:
             crit, e = to_tensors(critic_np, self.device), to_tensors(eb, self.device)
             actor_obs = crit["obs"][: bs - n_exp]
             info = self.sac.update(crit, actor_obs, e["obs"], e["act"], self.lambda_bc(), cfg.bc.q_normalize,
-                                   cfg.bc.q_filter)
+                                   cfg.bc.q_filter, self.prior_weight())
         else:
             crit = to_tensors(rb, self.device)
             info = self.sac.update(crit, crit["obs"])

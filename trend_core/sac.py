@@ -11,6 +11,8 @@ Options beyond the paper (each off by default, each a config key):
     sac.critic_layernorm  LayerNorm after every hidden layer of the critics (RLPD, Ball et al. 2023)
     sac.actor_delay_updates  the critic learns alone for this many updates before the actor (and the
                      temperature) follow it, so the BC-pretrained policy never climbs an untrained Q
+    bc.prior_weight  + prior_weight * E_{s~replay} ||pi(s) - pi_BC(s)||^2: the frozen BC-pretrained
+                     actor's mean action on the policy's own states (not only the demo's)
 
 The twin critics are one module with batched weights (one matmul per layer for both).
 """
@@ -18,6 +20,7 @@ The twin critics are one module with batched weights (one matmul per layer for b
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 
 import numpy as np
@@ -152,6 +155,11 @@ class SAC:
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         self.updates = 0
+        self.prior: Actor | None = None  # the frozen BC policy (bc.prior_weight), set by snapshot_prior
+
+    def snapshot_prior(self) -> None:
+        """Freeze a copy of the actor as it is now (after BC pretraining) as the prior policy."""
+        self.prior = copy.deepcopy(self.actor).requires_grad_(False)
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -170,10 +178,12 @@ class SAC:
 
     def update(self, critic_batch: dict[str, torch.Tensor], actor_obs: torch.Tensor,
                bc_obs: torch.Tensor | None = None, bc_act: torch.Tensor | None = None,
-               lambda_bc: float = 0.0, q_normalize: bool = False, filter_bc: bool = False) -> dict[str, torch.Tensor]:
+               lambda_bc: float = 0.0, q_normalize: bool = False, filter_bc: bool = False,
+               prior_weight: float = 0.0) -> dict[str, torch.Tensor]:
         """One SAC(+BC) step. The critic trains on critic_batch, the actor's SAC term on actor_obs,
         its BC term on (bc_obs, bc_act); q_normalize divides the SAC term by mean |Q| (no gradient);
-        filter_bc keeps the BC term only where Q rates the demo action higher (:func:`q_filter`).
+        filter_bc keeps the BC term only where Q rates the demo action higher (:func:`q_filter`);
+        prior_weight weighs the squared distance to the prior policy's mean action on actor_obs.
         Returns detached tensors (:func:`as_floats` reads them when they are logged)."""
         cfg = self.cfg
         info: dict[str, torch.Tensor] = {}
@@ -196,7 +206,7 @@ class SAC:
             # the next critic step would discard anyway.
             self.critic.requires_grad_(False)
             with self._autocast():
-                a, logp, _ = self.actor.sample(actor_obs)
+                a, logp, mean_a = self.actor.sample(actor_obs)
                 logp = logp.float()
                 q_pi = self.critic(actor_obs, a).float().min(0).values
                 actor_loss = (self.alpha.detach() * logp - q_pi).mean()
@@ -209,6 +219,12 @@ class SAC:
                     info["bc_loss"] = l_bc.detach()
                     if keep is not None:
                         info["bc_kept"] = keep.mean()
+                if prior_weight > 0 and self.prior is not None:
+                    with torch.no_grad():
+                        prior_a = self.prior.mean_action(actor_obs)
+                    l_prior = ((mean_a - prior_a) ** 2).sum(-1).mean().float()
+                    total = total + prior_weight * l_prior
+                    info["prior_loss"] = l_prior.detach()
             self.actor_opt.zero_grad(set_to_none=True)
             total.backward()
             self.critic.requires_grad_(True)
@@ -248,7 +264,8 @@ class SAC:
         return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
                 "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
                 "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "alpha_opt": self.alpha_opt.state_dict(), "updates": self.updates}
+                "alpha_opt": self.alpha_opt.state_dict(), "updates": self.updates,
+                "prior": None if self.prior is None else self.prior.state_dict()}
 
     def load_state_dict(self, s: dict) -> None:
         self.actor.load_state_dict(s["actor"])
@@ -260,6 +277,9 @@ class SAC:
         self.critic_opt.load_state_dict(s["critic_opt"])
         self.alpha_opt.load_state_dict(s["alpha_opt"])
         self.updates = s["updates"]
+        if s.get("prior") is not None:  # (checkpoints from before bc.prior_weight have none)
+            self.snapshot_prior()
+            self.prior.load_state_dict(s["prior"])
 
 
 class NumpyPolicy:
