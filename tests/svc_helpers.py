@@ -20,6 +20,7 @@ epochs = 2
 interval_steps = 200
 per_round = 20
 budget = {max_feedback}
+pool_episodes = {pool_episodes}
 [sac]
 batch_size = 32
 hidden = 32
@@ -43,9 +44,9 @@ policy_wait_s = 5
 
 
 def write_config(path: Path, run: str = "t", steps: int = 1000, max_feedback: int = 400, label_timeout: float = 5,
-                 ckpt_s: float = 60, slack: int = 100, extra: str = "") -> Path:
+                 ckpt_s: float = 60, slack: int = 100, pool_episodes: int = 100, extra: str = "") -> Path:
     path.write_text(TINY_TOML.format(run=run, steps=steps, max_feedback=max_feedback, label_timeout=label_timeout,
-                                     ckpt_s=ckpt_s, slack=slack) + extra)
+                                     ckpt_s=ckpt_s, slack=slack, pool_episodes=pool_episodes) + extra)
     return path
 
 

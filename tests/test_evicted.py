@@ -21,7 +21,7 @@ def test_a_label_for_evicted_segments_is_counted_and_used(tmp_path):
     url = f"http://127.0.0.1:{port}"
     # The pool keeps two episodes (10 segments): a query's segments are gone three episodes later.
     conf = write_config(tmp_path / "c.toml", steps=100_000, label_timeout=10, slack=20,
-                        extra="[query]\npool_episodes = 2\n")
+                        pool_episodes=2)
     env = {"MUJOCO_GL": "egl", "TREND_LABELLER__MODE": "human", "TREND_LABELLER__HUMAN__PORT": str(port),
            "TREND_LABELLER__HUMAN__TOKENS": '{alice = "tok-alice", bob = "tok-bob"}',
            "TREND_LABELLER__HUMAN__LEASE_S": "600",
