@@ -12,6 +12,7 @@ Loop (single thread; Zenoh callbacks only enqueue):
 
 from __future__ import annotations
 
+import collections
 import math
 import queue
 import signal
@@ -88,6 +89,7 @@ class LearnerService:
         s = self.session = open_session(self.cfg.bus)
         k = self.keys
         self.seg_inbox = Inbox(s, k.segments, self.drops, maxsize=20_000)
+        self.seg_backlog: collections.deque[tuple[str, bytes]] = collections.deque()
         self.label_inbox = Inbox(s, k.label_stream, self.drops)
         self.eval_inbox = Inbox(s, k.evals, self.drops)
         self.events: queue.Queue = queue.Queue()
@@ -292,7 +294,12 @@ class LearnerService:
                 self.run.log("left", env_steps=self.learner.env_steps, role=role, id=ident)
 
     def _drain_segments(self) -> None:
-        for _key, payload in self.seg_inbox.drain(200):
+        # Taken off the inbox in batches; what a due round interrupts stays in the backlog for the
+        # next pass (after the round opens), never dropped.
+        if not self.seg_backlog:
+            self.seg_backlog.extend(self.seg_inbox.drain(200))
+        while self.seg_backlog:
+            _key, payload = self.seg_backlog.popleft()
             try:
                 m = parse(pb.Segment, payload)
                 seg = decode_segment(m, self.cfg.run, self.obs_dim, self.act_dim, task=self.cfg.env.task,

@@ -1,0 +1,62 @@
+"""The learner service keeps every segment that reaches it: a reward round falling due in the middle
+of a batch taken off the inbox leaves the rest of the batch for the next pass, it does not drop it."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+
+from services.bus.codec import encode_segment
+from services.bus.keys import Keys
+from services.bus.session import open_session
+from services.config import BusConfig, load_service_config
+from services.learner.service import LearnerService
+from tests.svc_helpers import wait_for, write_config
+from trend_core.segments import Segment
+
+SEG, N = 20, 12  # twelve 20-step segments at once; the first round is due after the 100 seed steps
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _segment(rng: np.random.Generator, episode: int, t0: int) -> Segment:
+    return Segment(obs=rng.uniform(-1, 1, (SEG + 1, 39)).astype(np.float32),
+                   actions=rng.uniform(-1, 1, (SEG, 4)).astype(np.float32),
+                   rewards=rng.random(SEG).astype(np.float32), successes=np.zeros(SEG, bool),
+                   terminals=np.zeros(SEG, bool), actor="actor-0", episode=episode, t0=t0)
+
+
+def test_segments_behind_a_due_round_in_one_batch_are_all_kept(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{_port()}"
+    cfg = load_service_config(write_config(tmp_path / "c.toml", steps=10_000), environ={},
+                              overrides={"bus": {"listen": [endpoint], "multicast_scouting": False},
+                                         "train": {"device": "cpu"}})
+    svc = LearnerService(cfg, tmp_path / "run")
+    svc._open()  # the learner's real Zenoh session and inboxes, without its serving loop
+    actor = open_session(BusConfig(connect=[endpoint]))
+    try:
+        svc.labellers.add("labeller-0")  # a round may open: a labeller is alive
+        pub = actor.declare_publisher(Keys(cfg.run).segment("actor-0"))
+        wait_for(lambda: pub.matching_status.matching, 30, "the learner's segment subscriber")
+        rng = np.random.default_rng(0)
+        for i in range(N):
+            seg = _segment(rng, episode=i // 5, t0=(i % 5) * SEG)
+            pub.put(encode_segment(seg, cfg.run, cfg.env.task, seq=i).SerializeToString())
+        wait_for(lambda: svc.seg_inbox.q.qsize() == N, 30, "all segments in the learner's inbox")
+        passes = 0
+        while svc.seg_inbox.q.qsize() or svc.seg_backlog:
+            svc._drain_segments()  # stops at the due round each pass, as the serving loop's does
+            passes += 1
+            assert passes <= N
+        assert passes > 1  # the round did interrupt the batch
+        assert svc.learner.round_due()
+        assert svc.received == {"actor-0": N * SEG} and svc.learner.env_steps == N * SEG
+        assert len(svc.learner.replay) == N * SEG and svc.drops.total == 0
+    finally:
+        actor.close()
+        svc._close()
