@@ -106,6 +106,11 @@ def cmd_health(args: argparse.Namespace) -> int:
 def cmd_router(args: argparse.Namespace) -> int:
     from services.router import serve_router
 
+    if args.write_tls_config:
+        from services.bus.acl import write_tls_config
+
+        print(f"wrote {write_tls_config(args.write_tls_config)}")
+        return 0
     cfg = _config(args)
     return serve_router(cfg.bus, args.listen)
 
@@ -257,7 +262,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("router", help="a Zenoh router (for compose and multi-host deployments)")
     common(r)
-    r.add_argument("--listen", action="append", help="endpoint to listen on (default tcp/0.0.0.0:7447)")
+    r.add_argument("--listen", action="append",
+                   help="endpoint to listen on (default: bus.listen, else the bus.zenoh_config file's, "
+                        "else tcp/0.0.0.0:7447)")
+    r.add_argument("--write-tls-config", metavar="PATH",
+                   help="write the mutual-TLS router config with per-role access control (generated from the "
+                        "wire protocol's keys; docker/zenoh-router-tls.json5) and exit")
     r.set_defaults(func=cmd_router)
 
     h = sub.add_parser("health", help="exit 0 when this role's liveliness token is on the bus (healthchecks)")

@@ -18,6 +18,13 @@ class Keys:
         self.run = _check(run, "run id")
         self.root = f"trend/{run}"
 
+    @classmethod
+    def every_run(cls) -> Keys:
+        """The same key expressions with the run as a wildcard (``trend/*/...``): access-control rules."""
+        keys = cls.__new__(cls)
+        keys.run, keys.root = "*", "trend/*"
+        return keys
+
     def segment(self, actor: str) -> str:
         return f"{self.root}/segment/{_check(actor, 'actor id')}"
 
@@ -61,6 +68,10 @@ class Keys:
 
     def alive(self, role: str, ident: str) -> str:
         return f"{self.root}/alive/{_check(role, 'role')}/{_check(ident, 'id')}"
+
+    def alive_of(self, role: str) -> str:
+        """Every liveliness token of one role."""
+        return f"{self.root}/alive/{_check(role, 'role')}/*"
 
     @property
     def alive_all(self) -> str:

@@ -1,0 +1,288 @@
+"""Least privilege on the bus, end to end: `trend router` started from the committed
+docker/zenoh-router-tls.json5 (only the certificate paths and the port changed), certificates made
+here (a CA, one per role, one of a foreign CA), and raw Zenoh client sessions holding each role's
+certificate. Each role can do its job; what a role may not send never reaches anyone; clients without
+a certificate of our CA, or without TLS, get no session at all."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from services.bus.acl import CERT_DIR, COMMON_NAMES, TLS_CONFIG, render_tls_config
+from services.bus.keys import Keys
+from tests.bus_certs import CertAuthority
+from tests.human_helpers import ROOT, free_port, terminate
+from tests.svc_helpers import wait_for
+
+RUN = "acl"
+K = Keys(RUN)
+SETTLE_S = 0.5  # after a marker arrived: how long a forwarded forgery would still have to show up
+
+
+def test_committed_router_config_is_the_one_generated_from_the_keys():
+    assert TLS_CONFIG.read_text() == render_tls_config(), (
+        "docker/zenoh-router-tls.json5 drifted from services/bus/acl.py: "
+        "run `trend router --write-tls-config docker/zenoh-router-tls.json5`")
+
+
+@pytest.fixture(scope="module")
+def bus(tmp_path_factory):
+    d = tmp_path_factory.mktemp("acl")
+    ca = CertAuthority(d / "certs")
+    ca.issue("localhost", "router", server=True)
+    paths = {role: ca.issue(cn, role) for role, cn in COMMON_NAMES.items()}
+    paths["stranger"] = ca.issue("mallory", "stranger")  # our CA, but a name no rule knows
+    foreign = CertAuthority(d / "foreign", name="someone-else")
+    paths["foreign"] = foreign.issue(COMMON_NAMES["learner"], "foreign")  # the right name, the wrong CA
+    conf = d / "router.json5"
+    text = TLS_CONFIG.read_text()
+    assert text.count(f'"{CERT_DIR}/') == 3
+    conf.write_text(text.replace(f'"{CERT_DIR}/', f'"{ca.out}/'))
+    port = free_port()
+    env = dict(os.environ, TREND_BUS__ZENOH_CONFIG=json.dumps(str(conf)))
+    log = open(d / "router.log", "wb")  # noqa: SIM115 (kept open for the child)
+    router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", f"tls/127.0.0.1:{port}"],
+                              env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    b = Bus(port, ca.ca_pem, paths)
+    try:
+        wait_for(lambda: b.try_open("learner"), 30, "the TLS router")
+        yield b
+    finally:
+        b.close()
+        terminate(router)
+        log.close()
+
+
+class Bus:
+    """Client sessions to the router, one per certificate."""
+
+    def __init__(self, port: int, ca: Path, paths: dict[str, tuple[Path, Path]]):
+        self.port, self.ca, self.paths = port, ca, paths
+        self.sessions: dict[str, zenoh.Session] = {}
+        self.opened: list[zenoh.Session] = []  # every session opened, to close
+
+    def config(self, who: str | None, scheme: str = "tls", ca: Path | None = None) -> zenoh.Config:
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("connect/endpoints", json.dumps([f"{scheme}/localhost:{self.port}"]))
+        c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca or self.ca)))
+        if who is not None:
+            cert, key = self.paths[who]
+            c.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(cert)))
+            c.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(key)))
+            c.insert_json5("transport/link/tls/enable_mtls", "true")  # without it no certificate is sent
+        return c
+
+    def try_open(self, who: str) -> zenoh.Session | None:
+        try:
+            s = zenoh.open(self.config(who))
+        except zenoh.ZError:
+            return None
+        self.sessions.setdefault(who, s)
+        self.opened.append(s)
+        return s
+
+    def open_another(self, who: str) -> zenoh.Session:
+        """A second session with the same certificate."""
+        s = self.try_open(who)
+        assert s is not None
+        return s
+
+    def __getitem__(self, who: str) -> zenoh.Session:
+        return self.sessions.get(who) or wait_for(lambda: self.try_open(who), 10, f"a session for {who}")
+
+    def close(self) -> None:
+        for s in self.opened:
+            s.close()
+
+
+class Collector:
+    """A subscriber that only queues (key, payload): Zenoh's thread must not block."""
+
+    def __init__(self, session: zenoh.Session, key: str):
+        self.q: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self.sub = session.declare_subscriber(key, lambda s: self.q.put((str(s.key_expr), s.payload.to_bytes())))
+
+    def got(self) -> list[tuple[str, bytes]]:
+        out = []
+        while not self.q.empty():
+            out.append(self.q.get_nowait())
+        return out
+
+    def until(self, want: tuple[str, bytes], timeout: float = 10) -> list[tuple[str, bytes]]:
+        """Everything received up to and including ``want``; AssertionError if it does not come."""
+        seen: list[tuple[str, bytes]] = []
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            try:
+                seen.append(self.q.get(timeout=0.1))
+            except queue.Empty:
+                continue
+            if seen[-1] == want:
+                return seen
+        raise AssertionError(f"{want} never arrived; got {seen}")
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+def _matched(pub: zenoh.Publisher) -> bool:
+    return pub.matching_status.matching
+
+
+def _replies(session: zenoh.Session, selector: str) -> list[bytes]:
+    return [r.ok.payload.to_bytes() for r in session.get(selector, timeout=2.0) if r.ok is not None]
+
+
+def test_each_role_can_do_its_job(bus):
+    learner, labeller, actor = bus["learner"], bus["labeller"], bus["actor"]
+    at_learner = {k: Collector(learner, k) for k in (K.segments, K.evals, K.label_stream)}
+    at_actor = {k: Collector(actor, k) for k in (K.policy, K.control)}
+    at_labeller = Collector(labeller, K.queries)
+    alive: queue.Queue[str] = queue.Queue()
+    alive_sub = learner.liveliness().declare_subscriber(K.alive_all, lambda s: alive.put(str(s.key_expr)),
+                                                        history=True)
+    policy_q = learner.declare_queryable(K.policy, lambda q: q.reply(K.policy, b"weights-v7"))
+    labels_q = labeller.declare_queryable(K.labels, lambda q: q.reply(K.labels, b"label-record"))
+    tokens = [actor.liveliness().declare_token(K.alive("explore", "a0")),
+              labeller.liveliness().declare_token(K.alive("labeller", "labeller")),
+              learner.liveliness().declare_token(K.alive("learner", "learner"))]
+    try:
+        # Publishers see the subscribers across the router (the labeller holds labels until they match).
+        pubs = [(actor, K.segment("a0")), (actor, K.eval("a0")), (labeller, K.label(1)), (learner, K.query(1)),
+                (learner, K.policy), (learner, K.control)]
+        for session, key in pubs:
+            pub = session.declare_publisher(key)
+            wait_for(lambda pub=pub: _matched(pub), 10, f"a subscriber matching {key}")
+            pub.undeclare()
+
+        actor.put(K.segment("a0"), b"seg")
+        actor.put(K.eval("a0"), b"eval")
+        at_learner[K.segments].until((K.segment("a0"), b"seg"))
+        at_learner[K.evals].until((K.eval("a0"), b"eval"))
+
+        learner.put(K.policy, b"weights-v8")
+        learner.put(K.control, b"stop")
+        at_actor[K.policy].until((K.policy, b"weights-v8"))
+        at_actor[K.control].until((K.control, b"stop"))
+        assert wait_for(lambda: _replies(actor, K.policy), 10, "the policy reply") == [b"weights-v7"]
+
+        learner.put(K.query(1), b"query")
+        at_labeller.until((K.query(1), b"query"))
+        labeller.put(K.label(1), b"label")
+        at_learner[K.label_stream].until((K.label(1), b"label"))
+        assert wait_for(lambda: _replies(learner, f"{K.labels}?since=0"), 10, "the labels reply") == [b"label-record"]
+
+        want = {K.alive("explore", "a0"), K.alive("labeller", "labeller"), K.alive("learner", "learner")}
+        seen: set[str] = set()
+        wait_for(lambda: (seen.update(alive.get_nowait() for _ in range(alive.qsize())) or want <= seen), 10,
+                 "every role's liveliness token at the learner")
+        # `trend health` in each container asks for its own role's token, in a session of its own.
+        for who, key in (("actor", K.alive("explore", "a0")), ("labeller", K.alive("labeller", "labeller"))):
+            probe = bus.open_another(who)
+            got = [str(r.ok.key_expr) for r in probe.liveliness().get(key, timeout=2.0) if r.ok is not None]
+            assert got == [key], who
+    finally:
+        for t in tokens:
+            t.undeclare()
+        policy_q.undeclare()
+        labels_q.undeclare()
+        alive_sub.undeclare()
+        for c in (*at_learner.values(), *at_actor.values(), at_labeller):
+            c.close()
+
+
+def test_what_a_role_may_not_send_never_reaches_a_subscriber(bus):
+    learner, labeller, actor, stranger = bus["learner"], bus["labeller"], bus["actor"], bus["stranger"]
+    # Receivers in sessions of their own: a forger's own subscribers would hear it without the router.
+    other_actor, other_labeller = bus.open_another("actor"), bus.open_another("labeller")
+    at_learner = {k: Collector(learner, k) for k in (K.segments, K.label_stream, K.evals)}
+    at_labeller = Collector(other_labeller, K.queries)
+    at_actor = {k: Collector(other_actor, k) for k in (K.policy, K.control)}
+    collectors = [*at_learner.values(), at_labeller, *at_actor.values()]
+    try:
+        # The legitimate sender of each key reaches its subscriber first: the routes are in place.
+        routes = [(actor, K.eval("a0"), at_learner[K.evals]), (labeller, K.label(6), at_learner[K.label_stream]),
+                  (learner, K.control, at_actor[K.control]), (learner, K.query(6), at_labeller)]
+        for sender, key, collector in routes:
+            wait_for(lambda s=sender, k=key, c=collector: s.put(k, b"ping") or c.got(), 10, f"a route to {key}")
+        time.sleep(SETTLE_S)
+        for c in collectors:
+            c.got()
+        # Forgeries: an actor's label, query, policy and stop; a labeller posing as actor or learner; a
+        # certificate of our CA whose name no rule knows.
+        actor.put(K.label(5), b"forged")
+        actor.put(K.query(5), b"forged")
+        actor.put(K.policy, b"forged")
+        actor.put(K.control, b"forged")
+        labeller.put(K.segment("l0"), b"forged")
+        labeller.put(K.policy, b"forged")
+        labeller.put(K.control, b"forged")
+        labeller.put(K.query(5), b"forged")
+        stranger.put(K.segment("s0"), b"forged")
+        stranger.put(K.label(5), b"forged")
+        # Markers after the forgeries on the same links: once they arrive, the router has judged the rest.
+        received = []
+        for sender, key, _collector in routes:
+            sender.put(key, b"marker")
+        for _sender, key, collector in routes:
+            received += collector.until((key, b"marker"))
+        time.sleep(SETTLE_S)
+        received += [m for c in collectors for m in c.got()]
+        assert sorted(received) == sorted((key, b"marker") for _, key, _ in routes)
+
+        # Queryables a role may not declare are never asked: no forged policy, no forged labels.
+        forged = [actor.declare_queryable(K.labels, lambda q: q.reply(K.labels, b"forged")),
+                  labeller.declare_queryable(K.policy, lambda q: q.reply(K.policy, b"forged"))]
+        try:
+            assert _replies(learner, f"{K.labels}?since=0") == []
+            assert _replies(other_actor, K.policy) == []
+        finally:
+            for q in forged:
+                q.undeclare()
+
+        # A liveliness token under another role's key is never seen; the actor's own is.
+        alive: queue.Queue[str] = queue.Queue()
+        sub = learner.liveliness().declare_subscriber(K.alive_all, lambda s: alive.put(str(s.key_expr)), history=True)
+        fake = actor.liveliness().declare_token(K.alive("learner", "impostor"))
+        real = actor.liveliness().declare_token(K.alive("explore", "a9"))
+        try:
+            seen: list[str] = []
+
+            def drain() -> list[str]:
+                seen.extend(alive.get_nowait() for _ in range(alive.qsize()))
+                return seen
+
+            wait_for(lambda: K.alive("explore", "a9") in drain(), 10, "the actor's own token")
+            time.sleep(SETTLE_S)
+            assert K.alive("learner", "impostor") not in drain()
+        finally:
+            fake.undeclare()
+            real.undeclare()
+            sub.undeclare()
+    finally:
+        for c in collectors:
+            c.close()
+
+
+@pytest.mark.parametrize("client", ["foreign_ca", "no_certificate", "plain_tcp"])
+def test_a_client_without_a_certificate_of_our_ca_gets_no_session(bus, client):
+    conf = {"foreign_ca": lambda: bus.config("foreign"),
+            "no_certificate": lambda: bus.config(None),
+            "plain_tcp": lambda: bus.config(None, scheme="tcp")}[client]()
+    t0 = time.time()
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf).close()
+    assert time.time() - t0 < 15
+    # the router still serves the others
+    assert bus["learner"] is not None
