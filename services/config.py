@@ -114,6 +114,11 @@ class HumanConfig(_Section):
     clip_fps: int = Field(20, ge=1, le=60)
     clip_size: int = Field(256, ge=64, le=1024)
     max_body_bytes: int = Field(4096, ge=256)
+    # Token guessing: this many wrong tokens from one address within the window, and that address gets
+    # 429 (Retry-After) on every token-bearing request until the window has passed. Others are untouched.
+    auth_max_failures: int = Field(10, ge=1)
+    auth_window_s: float = Field(60.0, gt=0)
+    docs: bool = True  # false: no /docs, /redoc or /openapi.json (the API itself is unchanged)
 
 
 class LabellerConfig(_Section):

@@ -70,6 +70,9 @@ class HumanLabeller:
                         .replace('"bob"', "bob"),
                         TREND_LABELLER__HUMAN__OVERLAP=str(overlap), TREND_LABELLER__HUMAN__LEASE_S=str(lease_s),
                         TREND_LABELLER__HUMAN__CLIP_SIZE="128", TREND_LABELLER__HUMAN__SHUFFLE_SEED=str(shuffle_seed),
+                        # The OpenAPI fuzz pass sends hundreds of wrong tokens from one address; the
+                        # throttle itself is tested in tests/test_http_hardening.py.
+                        TREND_LABELLER__HUMAN__AUTH_MAX_FAILURES="100000",
                         TREND_BUS__LISTEN=json.dumps([self.endpoint]))
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc = None

@@ -25,6 +25,8 @@ from services.bus import trend_pb2 as pb
 from services.bus.codec import decode_segment
 from services.labeller.base import LabelBackend
 from services.labeller.store import Rejected
+from services.labeller.throttle import FailureThrottle
+from services.labeller.web_headers import headers_for, page_csp
 from trend_core.envs import task_spec
 
 STATIC = Path(__file__).parent / "static"
@@ -98,9 +100,15 @@ def build_app(store, cfg, offer: tuple[str, ...] = ("pending",)) -> FastAPI:
     task = cfg.env.task
     clips = ClipRenderer(task, store.path.parent / "clips", hc.clip_size, hc.clip_fps)
     rng = random.Random(hc.shuffle_seed)  # None: OS entropy; a seed makes tests' presentations repeatable
+    docs = {"docs_url": "/docs", "redoc_url": "/redoc", "openapi_url": "/openapi.json"} if hc.docs else \
+        {"docs_url": None, "redoc_url": None, "openapi_url": None}
     app = FastAPI(title="TREND labelling", version="1",
-                  description="Preference labelling for TREND: lease a query, watch both clips, answer.")
+                  description="Preference labelling for TREND: lease a query, watch both clips, answer.", **docs)
     app.state.clips = clips
+    page_html = (STATIC / "index.html").read_text()
+    page_policy = page_csp(page_html)
+    docs_paths = ("/docs", "/docs/oauth2-redirect", "/redoc") if hc.docs else ()
+    throttle = FailureThrottle(hc.auth_max_failures, hc.auth_window_s)
 
     @app.middleware("http")
     async def limit_body(request: Request, call_next):
@@ -113,14 +121,29 @@ def build_app(store, cfg, offer: tuple[str, ...] = ("pending",)) -> FastAPI:
                 return JSONResponse({"detail": f"request body over {hc.max_body_bytes} bytes"}, status_code=413)
         return await call_next(request)
 
+    # Added after limit_body, so it wraps it: its 413s carry the headers too.
+    @app.middleware("http")
+    async def security_headers(request: Request, call_next):
+        response = await call_next(request)
+        response.headers.update(headers_for(request.url.path, page_policy, docs_paths))
+        return response
+
     def annotator(request: Request) -> str:
         auth = request.headers.get("authorization", "")
         scheme, _, token = auth.partition(" ")
         if not auth or scheme.lower() != "bearer" or not token:
             raise HTTPException(401, "missing bearer token", headers={"WWW-Authenticate": "Bearer"})
-        for known, name in tokens.items():
-            if hmac.compare_digest(known.encode(), token.strip().encode()):
-                return name
+        client = request.client.host if request.client else "unknown"
+        wait = throttle.retry_after(client)
+        if wait is not None:  # checked before the token: a throttled client learns nothing about its guesses
+            raise HTTPException(429, f"too many wrong tokens from this address; retry in {wait} s",
+                                headers={"Retry-After": str(wait)})
+        presented = token.strip().encode()
+        # Every known token is compared, in constant time each, so the time taken says nothing either.
+        matches = [name for known, name in tokens.items() if hmac.compare_digest(known.encode(), presented)]
+        if matches:
+            return matches[0]
+        throttle.failed(client)
         raise HTTPException(403, "unknown token")
 
     def overlap_query(qid: int) -> bool:
@@ -128,7 +151,7 @@ def build_app(store, cfg, offer: tuple[str, ...] = ("pending",)) -> FastAPI:
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     def page() -> HTMLResponse:
-        return HTMLResponse((STATIC / "index.html").read_text())
+        return HTMLResponse(page_html)  # the text the policy's hashes were taken from
 
     @app.get("/api/health", summary="Liveness and queue size (no token needed)")
     def health() -> dict:
