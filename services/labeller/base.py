@@ -36,13 +36,15 @@ class LabelError(Exception):
 
     NOT_TRIED = ("circuit_open",)  # refused before anything was asked: not an attempt
 
-    def __init__(self, kind: str, detail: str = "", status: int | None = None):
+    def __init__(self, kind: str, detail: str = "", status: int | None = None, attempted: bool | None = None):
         super().__init__(f"{kind}: {detail}")
         self.kind, self.detail, self.status = kind, detail, status
+        self._attempted = attempted  # None: judged by kind
 
     @property
     def attempted(self) -> bool:
-        return self.kind not in self.NOT_TRIED
+        """Whether this failure counts against the query's attempt budget."""
+        return self.kind not in self.NOT_TRIED if self._attempted is None else self._attempted
 
 
 class LabelBackend:

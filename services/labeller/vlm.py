@@ -24,6 +24,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from services.labeller.base import LabelError
 from services.labeller.render import SegmentRenderer, crop_resize, png_bytes
@@ -168,14 +169,15 @@ class CircuitBreaker:
         self.opened_at: float | None = None
         self._lock = threading.Lock()
 
-    def allow(self) -> bool:
+    def admit(self) -> Literal["closed", "trial"] | None:
+        """``closed``: call; ``trial``: call, as the one probe of this cooldown; None: do not call."""
         with self._lock:
             if self.opened_at is None:
-                return True
+                return "closed"
             if time.time() - self.opened_at >= self.cooldown_s:
                 self.opened_at = time.time()  # one trial per cooldown
-                return True
-            return False
+                return "trial"
+            return None
 
     def record(self, ok: bool) -> None:
         with self._lock:
@@ -277,7 +279,8 @@ class VlmClient:
         cfg = self.cfg
         prompt_text = "\n".join(p for p in parts if isinstance(p, str))
         for attempt in range(cfg.max_retries + 1):
-            if not self.breaker.allow():
+            admitted = self.breaker.admit()
+            if admitted is None:
                 self.counters.add("vlm:circuit_open")
                 raise VlmError("circuit_open", "endpoint keeps failing; not calling it")
             self.limiter.wait()
@@ -293,6 +296,11 @@ class VlmClient:
                                    response=None, outcome="error", error=err.kind, status=err.status,
                                    message=err.detail, latency_s=time.time() - t0, attempt=attempt,
                                    created=time.time())
+                if admitted == "trial" and err.kind in ("rate_limited", "server", "timeout"):
+                    # The probe of an endpoint that was already failing for every query: the outage's
+                    # failure, not this query's, so it does not use up the query's attempts.
+                    self.counters.add("vlm:trial_failed")
+                    raise VlmError(err.kind, err.detail, err.status, attempted=False) from None
                 if err.kind not in ("rate_limited", "server", "timeout") or attempt == cfg.max_retries:
                     raise err from None
                 delay = min(cfg.backoff_max_s, cfg.backoff_base_s * 2**attempt) * (0.5 + self.rng.random())
