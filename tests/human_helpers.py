@@ -102,9 +102,9 @@ class HumanLabeller:
 class FakeLearner:
     """A real Zenoh session on the learner's side of the wire: publishes queries, collects labels."""
 
-    def __init__(self, endpoint: str):
+    def __init__(self, endpoint: str, bus: BusConfig | None = None):
         self.keys = Keys("h")
-        self.session = open_session(BusConfig(connect=[endpoint]))
+        self.session = open_session(bus or BusConfig(connect=[endpoint]))
         self.labels: dict[int, pb.PreferenceLabel] = {}
         self.asked: dict[int, pb.PreferenceQuery] = {}
         self.sub = self.session.declare_subscriber(self.keys.label_stream, self._on_label)
@@ -160,8 +160,9 @@ class LabellerProcess:
     def __init__(self, run_dir: Path, env: dict[str, str], run: str = "h"):
         self.run_dir = run_dir
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.env = dict(os.environ, MUJOCO_GL="egl", TREND_RUN=run, TREND_BUS__LISTEN=json.dumps([self.endpoint]),
-                        **env)
+        # ``env`` wins, so a test may also replace the bus settings (e.g. a TLS client of a router).
+        self.env = {**os.environ, "MUJOCO_GL": "egl", "TREND_RUN": run,
+                    "TREND_BUS__LISTEN": json.dumps([self.endpoint]), **env}
         self.proc = None
 
     def start(self) -> None:

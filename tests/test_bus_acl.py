@@ -17,10 +17,13 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from services.bus.acl import CERT_DIR, COMMON_NAMES, TLS_CONFIG, render_tls_config
+from services.bus import trend_pb2 as pb
+from services.bus.acl import CERT_DIR, COMMON_NAMES, TLS_CONFIG, client_tls_config, render_tls_config
+from services.bus.codec import decode_segment, parse
 from services.bus.keys import Keys
+from services.config import BusConfig
 from tests.bus_certs import CertAuthority
-from tests.human_helpers import ROOT, free_port, terminate
+from tests.human_helpers import ROOT, FakeLearner, LabellerProcess, free_port, terminate
 from tests.svc_helpers import wait_for
 
 RUN = "acl"
@@ -286,3 +289,63 @@ def test_a_client_without_a_certificate_of_our_ca_gets_no_session(bus, client):
     assert time.time() - t0 < 15
     # the router still serves the others
     assert bus["learner"] is not None
+
+
+def test_the_real_actor_and_labeller_serve_a_learner_through_the_router(bus, tmp_path):
+    """The services themselves, each with its role's certificate: an actor process's segments and a
+    labeller process's labels reach a learner-certificate session, and the learner's stop ends the actor."""
+    hk = Keys("h")
+    client_conf = {}
+    for role in ("actor", "labeller", "learner"):
+        cert, key = bus.paths[role]
+        client_conf[role] = tmp_path / f"{role}.json5"
+        client_conf[role].write_text(json.dumps(client_tls_config(str(bus.ca), str(cert), str(key))))
+    endpoint = f"tls/localhost:{bus.port}"
+
+    def bus_env(role: str) -> dict[str, str]:
+        return {"TREND_BUS__MODE": "client", "TREND_BUS__CONNECT": json.dumps([endpoint]), "TREND_BUS__LISTEN": "[]",
+                "TREND_BUS__ZENOH_CONFIG": json.dumps(str(client_conf[role]))}
+
+    (tmp_path / "lab").mkdir()
+    labeller = LabellerProcess(tmp_path / "lab", bus_env("labeller"))
+    actor_log = open(tmp_path / "actor.log", "wb")  # noqa: SIM115 (kept open for the child)
+    actor_env = dict(os.environ, MUJOCO_GL="egl", TREND_RUN="h", TREND_ACTOR__ID="a0", TREND_ACTOR__POLICY_WAIT_S="1",
+                     TREND_ENV__EPISODE_LENGTH="100", TREND_REWARD__SEGMENT_LENGTH="20", **bus_env("actor"))
+    learner = FakeLearner(endpoint, BusConfig(mode="client", connect=[endpoint],
+                                              zenoh_config=str(client_conf["learner"])))
+    segs = Collector(learner.session, hk.segments)
+    actor = None
+    try:
+        labeller.start()
+        actor = subprocess.Popen([sys.executable, "-m", "services.cli", "actor", "--run-dir", str(tmp_path / "act")],
+                                 env=actor_env, cwd=ROOT, stdout=actor_log, stderr=subprocess.STDOUT)
+
+        def alive() -> set[str]:
+            return {str(r.ok.key_expr) for r in learner.session.liveliness().get(hk.alive_all, timeout=1.0)
+                    if r.ok is not None}
+
+        wait_for(lambda: {hk.alive("explore", "a0"), hk.alive("labeller", "labeller")} <= alive(), 90,
+                 "the actor's and the labeller's tokens")
+        grant = pb.Control(run="h", granted_steps={"a0": 10_000}, incarnation=1)
+        got: list[bytes] = []
+
+        def two_segments() -> bool:
+            learner.session.put(hk.control, grant.SerializeToString())  # until the actor's subscriber is there
+            got.extend(p for _, p in segs.got())
+            return len(got) >= 2
+
+        wait_for(two_segments, 60, "two segments from the actor process", interval=0.5)
+        s0, s1 = (decode_segment(parse(pb.Segment, p), "h") for p in got[:2])
+        learner.ask(900, s0, s1)
+        wait_for(lambda: 900 in learner.labels, 30, "the labeller process's label")
+        assert learner.labels[900].source == "scripted"
+        stop = pb.Control(run="h", granted_steps={"a0": 10_000}, incarnation=1, stop=True)
+        learner.session.put(hk.control, stop.SerializeToString())
+        wait_for(lambda: actor.poll() is not None, 60, "the actor to stop on the learner's word")
+        assert actor.returncode == 0
+    finally:
+        segs.close()
+        learner.close()
+        terminate(actor)
+        labeller.stop()
+        actor_log.close()
