@@ -50,7 +50,7 @@ class DropCounter:
 
 # ---- arrays ---------------------------------------------------------------------------------
 def encode_array(a: np.ndarray, out: pb.Array | None = None) -> pb.Array:
-    a = np.ascontiguousarray(a)
+    a = np.asarray(a, order="C")  # not ascontiguousarray: it makes a 0-d array 1-d
     if a.dtype.byteorder == ">":
         a = a.astype(a.dtype.newbyteorder("<"))
     msg = out if out is not None else pb.Array()
@@ -84,7 +84,10 @@ def decode_array(msg: pb.Array, name: str, dtype: str | None = None, shape: tupl
         for e, got in zip(shape, shp, strict=True):
             if e is not None and e != got:
                 raise BadMessage("bad_shape", f"{name}: {shp}, expected {shape}")
-    arr = np.frombuffer(data, dtype=dt).reshape(shp).copy()  # writable, independent of the message
+    try:
+        arr = np.frombuffer(data, dtype=dt).reshape(shp).copy()  # writable, independent of the message
+    except ValueError:  # a zero-size array whose other sides multiply past what numpy can index
+        raise BadMessage("too_large", f"{name}: shape {shp}") from None
     # One reduction: a NaN or inf anywhere (or a sum overflowing float range) makes the sum non-finite.
     if finite and dt.kind == "f" and arr.size and not math.isfinite(arr.sum(dtype=np.float64)):
         raise BadMessage("non_finite", name)

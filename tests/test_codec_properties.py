@@ -1,0 +1,167 @@
+"""Properties of the wire codecs, over inputs hypothesis makes up: whatever is well-formed round-trips
+exactly, and whatever arrives — random arrays, flipped bits, cut-off bytes, NaN or inf anywhere —
+either decodes to what its fields say or raises BadMessage, never anything else."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from services.bus import trend_pb2 as pb
+from services.bus.codec import (
+    ALLOWED_DTYPES,
+    BadMessage,
+    decode_array,
+    decode_segment,
+    encode_array,
+    encode_segment,
+    label_to_y,
+    parse,
+)
+from trend_core.segments import Segment, SegmentPhysics
+from trend_core.teacher import NO_PREFERENCE
+
+RUN, TASK = "r", "button-press-v3"
+SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+small_shapes = hnp.array_shapes(min_dims=0, max_dims=3, min_side=0, max_side=5)
+
+
+@st.composite
+def arrays(draw) -> np.ndarray:
+    dtype = np.dtype(draw(st.sampled_from(sorted(ALLOWED_DTYPES) + [">f4", ">f8", ">i4", ">i8"])))
+    # Bounded: the decoder's finiteness check is one float64 sum, which (by design) also refuses float64
+    # arrays whose sum overflows.
+    big = 1e300 if dtype.itemsize == 8 else 2.0**127
+    elements = st.floats(-big, big, width=8 * dtype.itemsize) if dtype.kind == "f" else None
+    return draw(hnp.arrays(dtype, draw(small_shapes), elements=elements))
+
+
+@SETTINGS
+@given(arrays())
+def test_every_allowed_array_round_trips_exactly(a):
+    msg = pb.Array()
+    msg.ParseFromString(encode_array(a).SerializeToString())
+    out = decode_array(msg, "a")
+    assert out.dtype == a.dtype.newbyteorder("<") or out.dtype == a.dtype  # big-endian goes little
+    assert out.shape == a.shape and np.array_equal(out, a)
+    assert out.flags.writeable
+
+
+@SETTINGS
+@given(st.sampled_from(sorted(ALLOWED_DTYPES) + ["", "O", "<f2", ">f4", "<U8", "|V4", "x" * 50]),
+       st.lists(st.integers(0, 2**32 - 1), max_size=5), st.binary(max_size=300),
+       st.one_of(st.none(), st.lists(st.one_of(st.none(), st.integers(0, 6)), max_size=4).map(tuple)))
+def test_any_array_message_decodes_to_what_it_says_or_raises_bad_message(dtype, shape, data, expect):
+    msg = pb.Array(dtype=dtype, shape=shape, data=data)
+    try:
+        out = decode_array(msg, "a", shape=expect)
+    except BadMessage:
+        return
+    assert out.dtype.str == dtype and out.shape == tuple(shape) and out.nbytes == len(data)
+    if out.dtype.kind == "f" and out.size:
+        assert np.isfinite(out).all()
+
+
+@st.composite
+def segments(draw, physics: bool | None = None) -> Segment:
+    h, obs_dim, act_dim = draw(st.integers(1, 6)), draw(st.integers(1, 5)), draw(st.integers(1, 4))
+    f32 = st.floats(-1e6, 1e6, width=32)
+    obs = draw(hnp.arrays(np.float32, (h + 1, obs_dim), elements=f32))
+    acts = draw(hnp.arrays(np.float32, (h, act_dim), elements=st.floats(-1, 1, width=32)))
+    rewards = draw(hnp.arrays(np.float32, (h,), elements=f32))
+    succ, term = (draw(hnp.arrays(np.bool_, (h,))) for _ in range(2))
+    phys = None
+    if physics if physics is not None else draw(st.booleans()):
+        f64 = st.floats(-1e6, 1e6)
+        nq, nm, nb = draw(st.integers(1, 4)), draw(st.integers(0, 2)), draw(st.integers(0, 3))
+        phys = SegmentPhysics(*(draw(hnp.arrays(np.float64, s, elements=f64)) for s in
+                                ((h + 1, nq), (h + 1, nq), (h + 1, nm, 3), (h + 1, nm, 4), (nb, 3), (nb, 3))))
+    return Segment(obs, acts, rewards, succ, term, actor=draw(st.sampled_from(["a0", "actor-7"])),
+                   episode=draw(st.integers(0, 2**40)), t0=draw(st.integers(0, 10_000)),
+                   policy_version=draw(st.integers(0, 2**40)), physics=phys)
+
+
+def _wire(seg: Segment) -> pb.Segment:
+    return parse(pb.Segment, encode_segment(seg, RUN, TASK).SerializeToString())
+
+
+@SETTINGS
+@given(segments())
+def test_every_well_formed_segment_round_trips_exactly(seg):
+    m = _wire(seg)
+    out = decode_segment(m, RUN, seg.obs.shape[1], seg.actions.shape[1], seg.length, TASK)
+    for name in ("obs", "actions", "rewards", "successes", "terminals"):
+        assert np.array_equal(getattr(out, name), getattr(seg, name)), name
+    assert (out.actor, out.episode, out.t0, out.policy_version) == (seg.actor, seg.episode, seg.t0,
+                                                                    seg.policy_version)
+    assert (out.physics is None) == (seg.physics is None)
+    if seg.physics is not None:
+        for name in ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos"):
+            assert np.array_equal(getattr(out.physics, name), getattr(seg.physics, name)), name
+
+
+FLOAT_FIELDS = ["obs", "actions", "rewards", "physics.qpos", "physics.qvel", "physics.body_pos"]
+
+
+@SETTINGS
+@given(segments(physics=True), st.sampled_from(FLOAT_FIELDS), st.sampled_from([math.nan, math.inf, -math.inf]),
+       st.integers(0, 10_000))
+def test_a_non_finite_value_anywhere_is_refused(seg, field, bad, where):
+    m = _wire(seg)
+    holder = m.physics if field.startswith("physics.") else m
+    arr_msg = getattr(holder, field.split(".")[-1])
+    a = np.frombuffer(arr_msg.data, dtype=np.dtype(arr_msg.dtype)).copy()
+    if a.size == 0:
+        return  # e.g. no bodies: nothing to poison
+    a[where % a.size] = bad
+    arr_msg.data = a.tobytes()
+    with pytest.raises(BadMessage) as e:
+        decode_segment(parse(pb.Segment, m.SerializeToString()), RUN)
+    assert e.value.reason == "non_finite"
+
+
+@st.composite
+def mangled(draw, payload: bytes) -> bytes:
+    """Some bits flipped, then maybe cut short or lengthened with junk."""
+    b = bytearray(payload)
+    for pos in draw(st.lists(st.integers(0, len(b) * 8 - 1), min_size=1, max_size=8)):
+        b[pos // 8] ^= 1 << (pos % 8)
+    cut = draw(st.one_of(st.none(), st.integers(0, len(b))))
+    return bytes(b[:cut] if cut is not None else b) + draw(st.binary(max_size=8))
+
+
+_SEG = encode_segment(Segment(np.zeros((4, 3), np.float32), np.zeros((3, 2), np.float32), np.ones(3, np.float32),
+                              np.zeros(3, bool), np.zeros(3, bool), actor="a0",
+                              physics=SegmentPhysics(np.zeros((4, 2)), np.zeros((4, 2)), np.zeros((4, 1, 3)),
+                                                     np.zeros((4, 1, 4)), np.zeros((2, 3)), np.zeros((1, 3)))),
+                      RUN, TASK).SerializeToString()
+
+
+@settings(max_examples=400, deadline=None)
+@given(mangled(_SEG))
+def test_damaged_segment_bytes_decode_or_raise_bad_message(payload):
+    try:
+        seg = decode_segment(parse(pb.Segment, payload), RUN, 3, 2, None, TASK)
+    except BadMessage:
+        return
+    assert seg.obs.shape == (seg.length + 1, 3) and np.isfinite(seg.obs).all()
+    assert np.abs(seg.actions).max(initial=0) <= 1 + 1e-6
+
+
+_LABEL = pb.PreferenceLabel(run=RUN, query_id=5, choice=pb.PreferenceLabel.SECOND, source="scripted",
+                            seq=9).SerializeToString()
+
+
+@settings(max_examples=300, deadline=None)
+@given(mangled(_LABEL))
+def test_damaged_label_bytes_give_a_known_preference_or_bad_message(payload):
+    try:
+        y = label_to_y(parse(pb.PreferenceLabel, payload))
+    except BadMessage:
+        return
+    assert y in (0.0, 1.0, 0.5) or y == NO_PREFERENCE
