@@ -1,0 +1,492 @@
+"""Fuzzing the services over the bus: mutated copies of valid messages of every type, sent at a
+running learner, labeller and actor (each its own process, behind a `trend router` on loopback).
+
+Mutations: bit flips, truncation, junk appended, random bytes, an empty payload, and structured ones
+on the decoded message — wrong run, wrong dtype, huge or mismatched shapes, NaN / inf in arrays or
+scalars, actions out of range, unknown label choices, garbage policy weights, huge ids and counters.
+Every mutant is also judged here with the receiving service's own checks ("valid"). Afterwards each
+service must still be alive and still do its job: the actor's segments still reach the learner, and
+the labeller still labels a fresh query.
+
+Counts per message type: sent, valid (what the receiver's own checks, run here, accept), dropped
+(the receiver's drop counters; the actor exports none, so null there), accepted (segments: counted
+at the learner per actor id; others: sent - dropped), unaccounted (sent - dropped - accepted: lost
+between the wire and the checks). Crashes must be 0. The labeller's query drops also count the
+learner's own queries that carry an accepted fuzz segment whose physics is not finite (the learner
+keeps physics opaque; the labeller decodes it).
+
+    python bench/fuzz.py --quick      # < 1 minute: 25 mutants a type
+    python bench/fuzz.py --n 400
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import queue
+import random
+import tempfile
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+
+from _common import emit, spawn_cli
+
+RUN, TASK, OBS_DIM, ACT_DIM, SEG_LEN = "fuzz", "button-press-v3", 39, 4, 20
+CONFIG = f"""
+run = "{RUN}"
+[env]
+task = "{TASK}"
+episode_length = 100
+[reward]
+hidden = 32
+num_interact = 200
+reward_batch = 10
+segment_length = {SEG_LEN}
+epochs = 1
+[sac]
+batch_size = 32
+hidden = 32
+seed_steps = 100
+[bc]
+pretrain_steps = 10
+[train]
+total_steps = 10_000_000
+eval_every = 100_000
+torch_threads = 1
+[learner]
+publish_every = 50
+label_timeout_s = 5
+status_every_s = 0.3
+[actor]
+policy_wait_s = 2
+"""
+TYPES = ("segment", "eval", "label", "query", "policy", "control")
+
+
+# ---- valid messages -----------------------------------------------------------------------------
+def templates(cfg) -> dict[str, bytes]:
+    import numpy as np
+    import torch
+
+    from services.bus import trend_pb2 as pb
+    from services.bus.codec import encode_segment
+    from trend_core.envs import MetaWorldEnv
+    from trend_core.sac import Actor as PolicyNet
+    from trend_core.segments import SegmentRecorder
+
+    env = MetaWorldEnv(TASK, seed=3, episode_length=3 * SEG_LEN)
+    rng = np.random.default_rng(0)
+    obs, segs = env.reset(), []
+    for _ in range(2):
+        rec = SegmentRecorder(SEG_LEN)
+        rec.start(obs, env)
+        for _ in range(SEG_LEN):
+            a = rng.uniform(-1, 1, ACT_DIM).astype(np.float32)
+            obs, r, s, _ = env.step(a)
+            rec.record(a, obs, r, s, env)
+        segs.append(rec.emit("fuzz", 0, 0))
+    env.close()
+    seg = encode_segment(segs[0], RUN, TASK, seq=1)
+    query = pb.PreferenceQuery(run=RUN, id=1, task=TASK, round=0, created=time.time())
+    encode_segment(segs[0], RUN, TASK, out=query.seg0)
+    encode_segment(segs[1], RUN, TASK, out=query.seg1)
+    sc = cfg.sac
+    net = PolicyNet(OBS_DIM, ACT_DIM, sc.hidden, sc.layers, sc.log_std_min, sc.log_std_max)
+    buf = io.BytesIO()
+    torch.save(net.state_dict(), buf)
+    return {
+        "segment": seg.SerializeToString(),
+        "eval": pb.EvalReport(run=RUN, actor="fuzz", policy_version=1, policy_env_steps=100, episode_return=3.5,
+                              success=False, episode_length=100).SerializeToString(),
+        "label": pb.PreferenceLabel(run=RUN, query_id=1, choice=pb.PreferenceLabel.FIRST, source="fuzz",
+                                    seq=1).SerializeToString(),
+        "query": query.SerializeToString(),
+        "policy": pb.PolicySnapshot(run=RUN, version=1, env_steps=0, weights=buf.getvalue(),
+                                    task=TASK).SerializeToString(),
+        "control": pb.Control(run=RUN, granted_steps={"actor-0": 500}, incarnation=1).SerializeToString(),
+    }
+
+
+# ---- mutations ------------------------------------------------------------------------------------
+def _bitflip(rng: random.Random, b: bytes) -> bytes:
+    out = bytearray(b)
+    for _ in range(rng.randint(1, 8)):
+        pos = rng.randrange(len(out) * 8)
+        out[pos // 8] ^= 1 << (pos % 8)
+    return bytes(out)
+
+
+BYTE_MUTATIONS: dict[str, Callable[[random.Random, bytes], bytes]] = {
+    "bitflip": _bitflip,
+    "truncate": lambda rng, b: b[:rng.randrange(len(b))],
+    "junk_appended": lambda rng, b: b + rng.randbytes(rng.randint(1, 64)),
+    "random_bytes": lambda rng, b: rng.randbytes(rng.randint(1, 512)),
+    "empty": lambda rng, b: b"",
+}
+
+
+def _arrays(msg) -> list:
+    """Every Array field of a Segment (physics included)."""
+    p = msg.physics
+    return [msg.obs, msg.actions, msg.rewards, msg.successes, msg.terminals, p.qpos, p.qvel, p.mocap_pos,
+            p.mocap_quat, p.body_pos, p.site_pos]
+
+
+def _mutate_segment(rng: random.Random, m, kind: str) -> None:
+    import numpy as np
+
+    arr = rng.choice(_arrays(m))
+    if kind == "wrong_run":
+        m.run = "other-run"
+    elif kind == "wrong_task":
+        m.task = "hammer-v3"
+    elif kind == "no_actor":
+        m.actor = ""
+    elif kind == "wrong_dtype":
+        arr.dtype = rng.choice(["<f2", ">f4", "O", "<U4", "", "<c8", "<f8" if arr.dtype == "<f4" else "<f4"])
+    elif kind == "huge_shape":
+        arr.shape[:] = rng.choice([[2**31, 2**31], [2**32 - 1] * 3, [0, 2**32 - 1, 2**32 - 1], [10**9]])
+    elif kind == "shape_mismatch":
+        if arr.shape:
+            arr.shape[0] += rng.choice([-1, 1])
+    elif kind in ("nan", "inf"):
+        floats = [a for a in _arrays(m) if a.dtype in ("<f4", "<f8") and a.data]
+        a = rng.choice(floats)
+        v = np.frombuffer(a.data, dtype=np.dtype(a.dtype)).copy()
+        v[rng.randrange(v.size)] = math.nan if kind == "nan" else rng.choice([math.inf, -math.inf])
+        a.data = v.tobytes()
+    elif kind == "actions_out_of_range":
+        v = np.frombuffer(m.actions.data, dtype="<f4").copy()
+        v[rng.randrange(v.size)] = rng.choice([5.0, -3.0, 1e30])
+        m.actions.data = v.tobytes()
+    elif kind == "too_long":
+        m.seq = 2**63
+
+
+SEGMENT_KINDS = ["wrong_run", "wrong_task", "no_actor", "wrong_dtype", "huge_shape", "shape_mismatch", "nan", "inf",
+                 "actions_out_of_range", "too_long"]
+
+
+def structured(rng: random.Random, kind: str, payload: bytes) -> tuple[str, bytes]:
+    from services.bus import trend_pb2 as pb
+
+    cls = {"segment": pb.Segment, "eval": pb.EvalReport, "label": pb.PreferenceLabel, "query": pb.PreferenceQuery,
+           "policy": pb.PolicySnapshot, "control": pb.Control}[kind]
+    m = cls()
+    m.ParseFromString(payload)
+    if kind == "segment":
+        how = rng.choice(SEGMENT_KINDS)
+        _mutate_segment(rng, m, how)
+    elif kind == "query":
+        how = rng.choice(SEGMENT_KINDS + ["query_wrong_run", "huge_id"])
+        if how == "query_wrong_run":
+            m.run = "other-run"
+        elif how == "huge_id":
+            m.id = 2**64 - 1
+        else:
+            _mutate_segment(rng, rng.choice([m.seg0, m.seg1]), how)
+    elif kind == "eval":
+        how = rng.choice(["wrong_run", "nan", "inf", "huge_steps"])
+        if how == "wrong_run":
+            m.run = "other-run"
+        elif how == "nan":
+            m.episode_return = math.nan
+        elif how == "inf":
+            m.episode_return = math.inf
+        else:
+            m.policy_env_steps, m.policy_version = 2**64 - 1, 2**64 - 1
+    elif kind == "label":
+        how = rng.choice(["wrong_run", "unknown_choice", "unspecified_choice", "huge_ids"])
+        if how == "wrong_run":
+            m.run = "other-run"
+        elif how == "unknown_choice":
+            m.choice = rng.randint(5, 2**31 - 1)
+        elif how == "unspecified_choice":
+            m.choice = 0
+        else:
+            m.query_id, m.seq = rng.choice([(2**64 - 1, 1), (7, 2**64 - 1)])
+    elif kind == "policy":
+        how = rng.choice(["wrong_run", "garbage_weights", "truncated_weights", "other_network"])
+        if how == "wrong_run":
+            m.run = "other-run"
+        elif how == "garbage_weights":
+            m.weights = rng.randbytes(rng.randint(0, 4096))
+        elif how == "truncated_weights":
+            m.weights = m.weights[:rng.randrange(len(m.weights))]
+        else:
+            import torch
+
+            buf = io.BytesIO()
+            torch.save({"layer.weight": torch.zeros(3, 3)}, buf)
+            m.weights = buf.getvalue()
+        m.version = 2  # newer than the template, so an actor does consider it
+    else:  # control
+        how = rng.choice(["wrong_run", "huge_grant", "new_incarnation", "unknown_actor"])
+        if how == "wrong_run":
+            m.run = "other-run"
+        elif how == "huge_grant":
+            m.granted_steps["actor-0"] = 2**64 - 1
+        elif how == "new_incarnation":
+            m.incarnation = rng.randint(0, 2**64 - 1)
+            m.received_steps["actor-0"] = rng.randint(0, 2**64 - 1)
+        else:
+            m.granted_steps[rng.randbytes(8).hex()] = 1
+    return how, m.SerializeToString()
+
+
+# ---- the receivers' own checks ---------------------------------------------------------------------
+def judge(kind: str, payload: bytes, cfg) -> str | None:
+    """Why the receiving service would drop this (its reason, as it counts it), or None if it would
+    accept it: the same codec calls and checks it makes."""
+    from services.bus import trend_pb2 as pb
+    from services.bus.codec import BadMessage, decode_segment, label_to_y, parse
+
+    try:
+        if kind == "segment":
+            seg = decode_segment(parse(pb.Segment, payload), RUN, OBS_DIM, ACT_DIM, task=TASK, physics=False)
+            return None if seg.length <= SEG_LEN else "bad_shape"
+        if kind == "eval":
+            ev = parse(pb.EvalReport, payload)
+            return "wrong_run" if ev.run != RUN else None if math.isfinite(ev.episode_return) else "non_finite"
+        if kind == "label":
+            lab = parse(pb.PreferenceLabel, payload)
+            if lab.run != RUN:
+                return "wrong_run"
+            label_to_y(lab)
+            return None
+        if kind == "query":
+            q = parse(pb.PreferenceQuery, payload)
+            if q.run != RUN:
+                return "wrong_run"
+            if q.task != TASK:
+                return "wrong_task"
+            decode_segment(q.seg0, RUN)
+            decode_segment(q.seg1, RUN)
+            return None
+        if kind == "policy":
+            import torch
+
+            from trend_core.sac import Actor as PolicyNet
+
+            snap = parse(pb.PolicySnapshot, payload)
+            if snap.run != RUN:
+                return "wrong_run"
+            sc = cfg.sac
+            net = PolicyNet(OBS_DIM, ACT_DIM, sc.hidden, sc.layers, sc.log_std_min, sc.log_std_max)
+            try:
+                net.load_state_dict(torch.load(io.BytesIO(snap.weights), weights_only=True))
+            except Exception as e:  # noqa: BLE001 (what the actor counts as bad_weights)
+                return f"bad_weights:{type(e).__name__}"
+            return None
+        return None if parse(pb.Control, payload).run == RUN else "wrong_run"
+    except BadMessage as e:
+        return e.reason
+
+
+def is_stop(payload: bytes) -> bool:
+    """A mutant that is a valid stop for our run would end the actor legitimately: not sent."""
+    from services.bus import trend_pb2 as pb
+
+    c = pb.Control()
+    try:
+        c.ParseFromString(payload)
+    except Exception:  # noqa: BLE001
+        return False
+    return c.run == RUN and c.stop
+
+
+# ---- the run ---------------------------------------------------------------------------------------
+def read_status(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+def wait_for(cond: Callable[[], object], timeout: float, what: str) -> object:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.2)
+    raise TimeoutError(f"timed out after {timeout}s waiting for {what}")
+
+
+def drop_counts(learner: dict, labeller: dict) -> dict[str, int | None]:
+    d, c = learner.get("dropped", {}), labeller.get("counters", {})
+
+    def total(counts: dict, prefix: str) -> int:
+        return sum(v for k, v in counts.items() if k.startswith(prefix))
+
+    return {"segment": total(d, "segment:"), "eval": total(d, "eval:"), "label": total(d, "label:"),
+            "query": total(c, "query:"), "policy": None, "control": None}
+
+
+def reasons(learner: dict, labeller: dict) -> Counter:
+    """Every drop reason of the learner and the labeller, as ``kind:reason``."""
+    return Counter({k: v for k, v in learner.get("dropped", {}).items()}) + \
+        Counter({k: v for k, v in labeller.get("counters", {}).items() if k.startswith("query:")})
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="25 mutants a message type (< 1 minute)")
+    ap.add_argument("--n", type=int, default=200, help="mutants per message type")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--keep", help="keep the run folder here (default: a temporary one)")
+    args = ap.parse_args()
+    n = 25 if args.quick else args.n
+    t_start = time.time()
+
+    import zenoh
+
+    from services.bus import trend_pb2 as pb
+    from services.bus.keys import Keys
+    from services.bus.session import open_session
+    from services.config import BusConfig, load_service_config
+
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="trend-fuzz-"))
+    work.mkdir(parents=True, exist_ok=True)
+    conf = work / "fuzz.toml"
+    conf.write_text(CONFIG)
+    cfg = load_service_config(conf, environ={})
+    keys = Keys(RUN)
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    bus_env = {"TREND_BUS__MODE": "client", "TREND_BUS__CONNECT": json.dumps([endpoint])}
+    run_dir = work / "run"
+    procs = {"router": spawn_cli(["router", "--listen", endpoint], log=work / "router.log")}
+    time.sleep(0.5)
+    for role in ("learner", "labeller", "actor"):
+        procs[role] = spawn_cli([role, "-c", str(conf), "--run-dir", str(run_dir)], env=bus_env,
+                                log=work / f"{role}.log")
+    session = open_session(BusConfig(mode="client", connect=[endpoint]))
+    labels: queue.Queue[int] = queue.Queue()
+
+    def on_label(sample) -> None:  # our own mutated labels pass by here too
+        m = pb.PreferenceLabel()
+        try:
+            m.ParseFromString(sample.payload.to_bytes())
+        except Exception:  # noqa: BLE001
+            return
+        labels.put(m.query_id)
+
+    label_sub = session.declare_subscriber(keys.label_stream, on_label)
+    learner_status, labeller_status = run_dir / "status.json", run_dir / "labeller" / "status.json"
+    result: dict = {"bench": "fuzz", "quick": args.quick, "seed": args.seed, "per_type": n}
+    ok = True
+    try:
+        def alive() -> set[str]:
+            return {str(r.ok.key_expr) for r in session.liveliness().get(keys.alive_all, timeout=1.0)
+                    if r.ok is not None}
+
+        want = {keys.alive("learner", "learner"), keys.alive("labeller", "labeller"), keys.alive("explore", "actor-0")}
+        wait_for(lambda: want <= alive(), 120, "every service's liveliness token")
+        wait_for(lambda: read_status(learner_status).get("received", {}).get("actor-0"), 120,
+                 "the actor's first segments at the learner")
+        wait_for(lambda: read_status(labeller_status), 30, "the labeller's status")
+        before = drop_counts(read_status(learner_status), read_status(labeller_status))
+        received_before = dict(read_status(learner_status).get("received", {}))
+        reasons_before = reasons(read_status(learner_status), read_status(labeller_status))
+        rng = random.Random(args.seed)
+        base = templates(cfg)
+        sent, valid, how_counts, predicted, skipped = Counter(), Counter(), Counter(), Counter(), 0
+        put_keys = {"segment": lambda i: keys.segment("fuzz"), "eval": lambda i: keys.eval("fuzz"),
+                    "label": keys.label, "query": keys.query, "policy": lambda i: keys.policy,
+                    "control": lambda i: keys.control}
+        for kind in TYPES:
+            for i in range(n):
+                if rng.random() < 0.5:
+                    how = rng.choice(sorted(BYTE_MUTATIONS))
+                    payload = BYTE_MUTATIONS[how](rng, base[kind])
+                else:
+                    how, payload = structured(rng, kind, base[kind])
+                if kind == "control" and is_stop(payload):
+                    skipped += 1
+                    continue
+                sent[kind] += 1
+                how_counts[f"{kind}:{how}"] += 1
+                reason = judge(kind, payload, cfg)
+                valid[kind] += reason is None
+                predicted[f"{kind}:{reason}"] += reason is not None
+                session.put(put_keys[kind](10_000 + i), payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+        # The receivers have judged everything once their counters stop moving.
+        def settled() -> dict | None:
+            a = drop_counts(read_status(learner_status), read_status(labeller_status))
+            time.sleep(1.5)
+            b = drop_counts(read_status(learner_status), read_status(labeller_status))
+            return b if a == b else None
+
+        after = wait_for(settled, 30, "the drop counters to settle")
+        dropped = {k: (after[k] - before[k]) if after[k] is not None else None for k in TYPES}
+        accepted = {k: (sent[k] - dropped[k]) if dropped[k] is not None else None for k in TYPES}
+        # Segments can be counted where they land: the learner's steps per actor id other than the real one.
+        received = read_status(learner_status).get("received", {})
+        accepted["segment"] = sum(v - received_before.get(a, 0) for a, v in received.items() if a != "actor-0") \
+            // SEG_LEN
+
+        # Still doing their jobs: the actor's segments still reach the learner; the labeller labels.
+        steps = read_status(learner_status).get("received", {}).get("actor-0", 0)
+        actor_ok = bool(wait_for(lambda: read_status(learner_status).get("received", {}).get("actor-0", 0) > steps,
+                                 60, "new segments from the actor"))
+        probe = pb.PreferenceQuery()
+        probe.ParseFromString(base["query"])
+        probe.id = 999_999
+        session.put(keys.query(probe.id), probe.SerializeToString())
+
+        def labelled() -> bool:
+            while not labels.empty():
+                if labels.get_nowait() == probe.id:
+                    return True
+            return False
+
+        labeller_ok = bool(wait_for(labelled, 60, "the labeller to label a fresh query"))
+        crashed = {name: p.returncode for name, p in procs.items() if p.poll() is not None}
+        result.update({
+            "sent": dict(sent), "valid": dict(valid), "dropped": dropped,
+            "accepted": accepted,
+            # Neither dropped nor accepted: lost between the wire and the receiver's checks.
+            "unaccounted": {k: sent[k] - dropped[k] - accepted[k] for k in TYPES if dropped[k] is not None},
+            "skipped_valid_stops": skipped, "mutations": dict(sorted(how_counts.items())),
+            # The receivers' reasons next to ours for the same mutants (the actor's are not exported).
+            "drop_reasons": dict(sorted((reasons(read_status(learner_status), read_status(labeller_status))
+                                         - reasons_before).items())),
+            "predicted_reasons": dict(sorted((k, v) for k, v in predicted.items() if v)),
+            "crashes": len(crashed), "crashed": crashed, "still_working": {"actor_to_learner": actor_ok,
+                                                                            "labeller": labeller_ok},
+            "alive_tokens": sorted(alive()),
+        })
+        ok = not crashed and actor_ok and labeller_ok
+    except TimeoutError as e:
+        result.update({"error": str(e), "crashed": {k: p.returncode for k, p in procs.items() if p.poll() is not None}})
+        result["crashes"] = len(result["crashed"])
+        ok = False
+    finally:
+        label_sub.undeclare()
+        session.close()
+        for name in ("actor", "labeller", "learner", "router"):
+            p = procs[name]
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(20)
+                except Exception:  # noqa: BLE001
+                    p.kill()
+    result["wall_s"] = round(time.time() - t_start, 1)
+    result["logs"] = str(work)
+    emit(result)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
