@@ -56,6 +56,7 @@ def bus(tmp_path_factory):
     router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", f"tls/127.0.0.1:{port}"],
                               env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     b = Bus(port, ca.ca_pem, paths)
+    b.router_config = conf
     try:
         wait_for(lambda: b.try_open("learner"), 30, "the TLS router")
         yield b
@@ -72,6 +73,7 @@ class Bus:
         self.port, self.ca, self.paths = port, ca, paths
         self.sessions: dict[str, zenoh.Session] = {}
         self.opened: list[zenoh.Session] = []  # every session opened, to close
+        self.router_config: Path | None = None  # the committed file with this test's certificate paths
 
     def config(self, who: str | None, scheme: str = "tls", ca: Path | None = None) -> zenoh.Config:
         c = zenoh.Config()
@@ -349,3 +351,25 @@ def test_the_real_actor_and_labeller_serve_a_learner_through_the_router(bus, tmp
         terminate(actor)
         labeller.stop()
         actor_log.close()
+
+
+def test_trend_router_listens_where_the_config_file_says_when_no_endpoint_is_given(bus, tmp_path):
+    """With bus.zenoh_config and no --listen, `trend router` keeps the file's TLS endpoint (it used to
+    fall back to plain tcp/0.0.0.0:7447)."""
+    port = free_port()
+    text = bus.router_config.read_text()
+    assert '"tls/0.0.0.0:7447"' in text
+    conf = tmp_path / "router.json5"
+    conf.write_text(text.replace('"tls/0.0.0.0:7447"', f'"tls/127.0.0.1:{port}"'))
+    env = dict(os.environ, TREND_BUS__ZENOH_CONFIG=json.dumps(str(conf)))
+    router = subprocess.Popen([sys.executable, "-m", "services.cli", "router"], env=env, cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert "listening on the endpoints of" in router.stdout.readline()
+        other = Bus(port, bus.ca, bus.paths)
+        try:
+            assert wait_for(lambda: other.try_open("learner"), 30, "a TLS session on the file's endpoint")
+        finally:
+            other.close()
+    finally:
+        terminate(router)
