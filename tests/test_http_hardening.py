@@ -116,4 +116,8 @@ def test_the_api_docs_can_be_switched_off(serve, docs):
     url = serve(docs=docs)
     codes = [httpx.get(url + p).status_code for p in ("/docs", "/redoc", "/openapi.json")]
     assert codes == ([200] * 3 if docs else [404] * 3)
+    if docs:  # the throttle's answer is documented where a token is asked for, and only there
+        paths = httpx.get(url + "/openapi.json").json()["paths"]
+        assert "429" in paths["/api/stats"]["get"]["responses"] and "429" in paths["/api/next"]["get"]["responses"]
+        assert "429" not in paths["/api/health"]["get"]["responses"]
     assert httpx.get(url + "/api/stats", headers=GOOD).status_code == 200  # the API itself stays

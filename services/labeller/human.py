@@ -19,6 +19,7 @@ from typing import Any, Literal
 from fastapi import Depends, FastAPI, HTTPException, Query, Request
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from fastapi.routing import APIRoute
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.bus import trend_pb2 as pb
@@ -47,6 +48,11 @@ def load_tokens(tokens: dict[str, str], tokens_file: str | None) -> dict[str, st
 
 
 LEASE_ID = r"^[0-9a-f]{32}$"
+AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"description": "no bearer token"},
+    403: {"description": "unknown token"},
+    429: {"description": "too many wrong tokens from this address: wait the Retry-After seconds"},
+}
 
 
 class LabelIn(BaseModel):
@@ -227,6 +233,10 @@ def build_app(store, cfg, offer: tuple[str, ...] = ("pending",)) -> FastAPI:
                 "labels_last_hour": st["labels_last_hour"], "agreement": st["agreement"],
                 "agreement_pairs": st["agreement_pairs"], "accuracy": store.accuracy()["accuracy"], "you": who}
 
+    # Every token-guarded operation documents its auth answers (the schema is built on first request).
+    for route in app.routes:
+        if isinstance(route, APIRoute) and any(d.call is annotator for d in route.dependant.dependencies):
+            route.responses = {**AUTH_RESPONSES, **route.responses}
     return app
 
 
