@@ -154,9 +154,9 @@ def test_each_role_can_do_its_job(bus):
     at_learner = {k: Collector(learner, k) for k in (K.segments, K.evals, K.label_stream)}
     at_actor = {k: Collector(actor, k) for k in (K.policy, K.control)}
     at_labeller = Collector(labeller, K.queries)
-    alive: queue.Queue[str] = queue.Queue()
-    alive_sub = learner.liveliness().declare_subscriber(K.alive_all, lambda s: alive.put(str(s.key_expr)),
-                                                        history=True)
+    alive: queue.Queue[str] = queue.Queue()  # "PUT key" when a token appears, "DELETE key" when it goes
+    alive_sub = learner.liveliness().declare_subscriber(
+        K.alive_all, lambda s: alive.put(f"{str(s.kind).split('.')[-1]} {s.key_expr}"), history=True)
     policy_q = learner.declare_queryable(K.policy, lambda q: q.reply(K.policy, b"weights-v7"))
     labels_q = labeller.declare_queryable(K.labels, lambda q: q.reply(K.labels, b"label-record"))
     tokens = [actor.liveliness().declare_token(K.alive("explore", "a0")),
@@ -188,15 +188,23 @@ def test_each_role_can_do_its_job(bus):
         at_learner[K.label_stream].until((K.label(1), b"label"))
         assert wait_for(lambda: _replies(learner, f"{K.labels}?since=0"), 10, "the labels reply") == [b"label-record"]
 
-        want = {K.alive("explore", "a0"), K.alive("labeller", "labeller"), K.alive("learner", "learner")}
+        want = {f"PUT {k}" for k in (K.alive("explore", "a0"), K.alive("labeller", "labeller"),
+                                     K.alive("learner", "learner"))}
         seen: set[str] = set()
-        wait_for(lambda: (seen.update(alive.get_nowait() for _ in range(alive.qsize())) or want <= seen), 10,
-                 "every role's liveliness token at the learner")
+
+        def saw(events: set[str]) -> bool:
+            seen.update(alive.get_nowait() for _ in range(alive.qsize()))
+            return events <= seen
+
+        wait_for(lambda: saw(want), 10, "every role's liveliness token at the learner")
         # `trend health` in each container asks for its own role's token, in a session of its own.
         for who, key in (("actor", K.alive("explore", "a0")), ("labeller", K.alive("labeller", "labeller"))):
             probe = bus.open_another(who)
             got = [str(r.ok.key_expr) for r in probe.liveliness().get(key, timeout=2.0) if r.ok is not None]
             assert got == [key], who
+        # An actor leaving is seen too: the learner stops granting it credits.
+        tokens.pop(0).undeclare()
+        wait_for(lambda: saw({f"DELETE {K.alive('explore', 'a0')}"}), 10, "the actor's token to go")
     finally:
         for t in tokens:
             t.undeclare()
