@@ -27,6 +27,7 @@ import json
 import math
 import queue
 import random
+import socket
 import tempfile
 import time
 from collections import Counter
@@ -329,8 +330,14 @@ def drop_counts(learner: dict, labeller: dict) -> dict[str, int | None]:
 
 def reasons(learner: dict, labeller: dict) -> Counter:
     """Every drop reason of the learner and the labeller, as ``kind:reason``."""
-    return Counter({k: v for k, v in learner.get("dropped", {}).items()}) + \
+    return Counter(learner.get("dropped", {})) + \
         Counter({k: v for k, v in labeller.get("counters", {}).items() if k.startswith("query:")})
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def main() -> int:
@@ -356,12 +363,7 @@ def main() -> int:
     conf.write_text(CONFIG)
     cfg = load_service_config(conf, environ={})
     keys = Keys(RUN)
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     bus_env = {"TREND_BUS__MODE": "client", "TREND_BUS__CONNECT": json.dumps([endpoint])}
     run_dir = work / "run"
     procs = {"router": spawn_cli(["router", "--listen", endpoint], log=work / "router.log")}
