@@ -301,6 +301,7 @@ def test_a_client_without_a_certificate_of_our_ca_gets_no_session(bus, client):
     assert bus["learner"] is not None
 
 
+@pytest.mark.slow
 def test_the_real_actor_and_labeller_serve_a_learner_through_the_router(bus, tmp_path):
     """The services themselves, each with its role's certificate: an actor process's segments and a
     labeller process's labels reach a learner-certificate session, and the learner's stop ends the actor."""
