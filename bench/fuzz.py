@@ -44,10 +44,11 @@ task = "{TASK}"
 episode_length = 100
 [reward]
 hidden = 32
-num_interact = 200
-reward_batch = 10
 segment_length = {SEG_LEN}
 epochs = 1
+[query]
+interval_steps = 200
+per_round = 10
 [sac]
 batch_size = 32
 hidden = 32
