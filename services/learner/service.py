@@ -157,7 +157,8 @@ class LearnerService:
     def checkpoint(self) -> Path:
         self.last_ckpt = time.time()
         path = self.run.save_checkpoint(self.state_dict(), self.learner.env_steps, self.cfg.train.checkpoint_keep)
-        self.run.log("checkpoint", env_steps=self.learner.env_steps, path=str(path), labels=len(self.learner.prefs))
+        self.run.log("checkpoint", env_steps=self.learner.env_steps, path=str(path), labels=len(self.learner.prefs),
+                     policy_version=self.learner.policy_version)
         return path
 
     def _resume(self) -> bool:
