@@ -91,6 +91,9 @@ class RunFolder:
         tmp = target.with_suffix(".tmp")
         torch.save(state, tmp)
         os.replace(tmp, target)
+        # One process writes checkpoints: any other temp file was left by one killed mid-write.
+        for stale in self.ckpt_dir.glob("ckpt_*.tmp"):
+            stale.unlink(missing_ok=True)
         for old in sorted(self.ckpt_dir.glob("ckpt_*.pt"))[:-keep]:
             old.unlink()
         return target
