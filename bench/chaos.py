@@ -316,6 +316,7 @@ class Chaos:
                 "labels_lost_beyond_cursor": sum(committed[q] > cursor for q in lost),
                 "resumes": len(_metrics(self.run_dir, "resume")), "regressions": self.watch.regressions(),
                 "orphans": len(orphans), "unplanned_exits": self.sup_done.unplanned,
+                "checkpoint_tmp_files": len(list((self.run_dir / "checkpoints").glob("*.tmp"))),
                 "exit_codes": {ch.name: ch.proc.returncode for ch in self.la.children},
                 "final_env_steps": _json(self.run_dir / "status.json").get("env_steps")}
 
@@ -334,7 +335,7 @@ def run_chaos(work: Path, kills: int = 3, actors: int = 4, seed: int = 0, ckpt_s
         if ch.sup is not None:
             ch.sup_done = ch.sup
         ch.la.stop(timeout=20)
-    out = {"kills": kills, "actors": actors, "seed": seed, **ch.verify()}
+    out = {"bench": "chaos", "kills": kills, "actors": actors, "seed": seed, **ch.verify()}
     times = [r["recovery_s"] for r in ch.recoveries if r["recovery_s"] is not None]
     out.update(longest_recovery_s=max(times, default=None),
                not_recovered=sum(not r["recovered"] for r in ch.recoveries), recoveries=ch.recoveries,
@@ -356,6 +357,7 @@ def main() -> None:
     else:
         with tempfile.TemporaryDirectory(prefix="trend-chaos-") as d:
             res = run_chaos(Path(d), kills, a.actors, a.seed)
+    res["quick"] = a.quick
     for r in res["recoveries"]:
         print(f"  kill {r['victim']:<9} back after {r['recovery_s']} s")
     print(f"kills {res['kills']} | labels committed {res['labels_committed']} lost {res['labels_lost']} | "
