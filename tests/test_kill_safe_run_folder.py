@@ -26,3 +26,15 @@ def test_a_resume_drops_a_record_torn_by_a_kill_and_keeps_the_rest(tmp_path):
     lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["env_steps"] for line in lines] == [0, 100]
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_a_resume_drops_an_eval_row_torn_by_a_kill_and_keeps_the_rest(tmp_path):
+    run = RunFolder(tmp_path)
+    for step in (100, 200):
+        run.log("eval", env_steps=step, success_rate=0.5, mean_return=10.0)
+    run.close()
+    with open(tmp_path / "eval.csv", "a") as f:
+        f.write("30")  # the killed writer's last, unfinished row
+    RunFolder(tmp_path).truncate_metrics_after(1000)
+    rows = (tmp_path / "eval.csv").read_text().splitlines()
+    assert rows == ["env_steps,success_rate,mean_return", "100,0.5,10.0", "200,0.5,10.0"]
