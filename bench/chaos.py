@@ -230,6 +230,7 @@ class Chaos:
         self.watch = Watch(self.run_dir)
         self.sup: Supervisor | None = None
         self.recoveries: list[dict] = []
+        self.caught_up = False  # the learner held every stored label before the ordered stop
 
     def tick_until(self, cond: Callable[[dict], object], timeout: float) -> bool:
         deadline = time.time() + timeout
@@ -293,7 +294,7 @@ class Chaos:
 
         self.sup_done = self.sup
         self.sup = None  # nothing is restarted from here on
-        self.tick_until(caught_up, timeout)
+        self.caught_up = self.tick_until(caught_up, timeout)
         drain = time.time() - t0
         self.la.stop()
         return drain
@@ -339,7 +340,8 @@ def run_chaos(work: Path, kills: int = 3, actors: int = 4, seed: int = 0, ckpt_s
     times = [r["recovery_s"] for r in ch.recoveries if r["recovery_s"] is not None]
     out.update(longest_recovery_s=max(times, default=None),
                not_recovered=sum(not r["recovered"] for r in ch.recoveries), recoveries=ch.recoveries,
-               warmup_s=round(warm, 1), drain_s=round(drain, 1), wall_s=round(time.time() - t0, 1))
+               caught_up=ch.caught_up, warmup_s=round(warm, 1), drain_s=round(drain, 1),
+               wall_s=round(time.time() - t0, 1))
     return out
 
 
