@@ -245,7 +245,7 @@ def judge(kind: str, payload: bytes, cfg) -> str | None:
     """Why the receiving service would drop this (its reason, as it counts it), or None if it would
     accept it: the same codec calls and checks it makes."""
     from services.bus import trend_pb2 as pb
-    from services.bus.codec import BadMessage, decode_segment, label_to_y, parse
+    from services.bus.codec import BadMessage, check_count, decode_segment, label_to_y, parse
 
     try:
         if kind == "segment":
@@ -253,7 +253,13 @@ def judge(kind: str, payload: bytes, cfg) -> str | None:
             return None if seg.length <= SEG_LEN else "bad_shape"
         if kind == "eval":
             ev = parse(pb.EvalReport, payload)
-            return "wrong_run" if ev.run != RUN else None if math.isfinite(ev.episode_return) else "non_finite"
+            if ev.run != RUN:
+                return "wrong_run"
+            if not math.isfinite(ev.episode_return):
+                return "non_finite"
+            check_count(ev.policy_env_steps, "policy_env_steps")
+            check_count(ev.policy_version, "policy_version")
+            return None
         if kind == "label":
             lab = parse(pb.PreferenceLabel, payload)
             if lab.run != RUN:
@@ -266,6 +272,7 @@ def judge(kind: str, payload: bytes, cfg) -> str | None:
                 return "wrong_run"
             if q.task != TASK:
                 return "wrong_task"
+            check_count(q.id, "query id")
             decode_segment(q.seg0, RUN)
             decode_segment(q.seg1, RUN)
             return None

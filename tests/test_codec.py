@@ -109,3 +109,16 @@ def test_a_segment_with_opaque_physics_survives_a_checkpoint_pickle():
     torch.save({"pool": [light]}, buf)  # what the learner's checkpoint does with its segment pool
     back = torch.load(io.BytesIO(buf.getvalue()), weights_only=False)["pool"][0]
     assert encode_segment(back, "r", "hammer-v3").physics.SerializeToString() == m.physics.SerializeToString()
+
+
+def test_counts_beyond_two_to_the_53_are_damaged_messages():
+    # A query id or step count that SQLite's signed 64-bit INTEGER and float metric steps cannot hold
+    # exactly is dropped as out_of_range instead of crashing the labeller's store or the metrics sinks
+    # (both happened under bench/fuzz.py before this check).
+    from services.bus.codec import MAX_COUNT, BadMessage, check_count
+
+    assert check_count(MAX_COUNT, "id") == MAX_COUNT
+    for bad in (MAX_COUNT + 1, 2**63, 2**64 - 1):
+        with pytest.raises(BadMessage) as e:
+            check_count(bad, "id")
+        assert e.value.reason == "out_of_range"

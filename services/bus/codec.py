@@ -48,6 +48,19 @@ class DropCounter:
             return sum(self._counts.values())
 
 
+# ---- counts ---------------------------------------------------------------------------------
+# Step counts, policy versions and query ids travel as uint64 but are stored in SQLite (signed 64-bit)
+# and logged as metric steps and floats: anything above 2^53 is exact in none of them, and no run
+# comes near it, so a larger value is a damaged or forged message.
+MAX_COUNT = 2**53
+
+
+def check_count(value: int, name: str) -> int:
+    if value > MAX_COUNT:
+        raise BadMessage("out_of_range", f"{name}: {value}")
+    return int(value)
+
+
 # ---- arrays ---------------------------------------------------------------------------------
 def encode_array(a: np.ndarray, out: pb.Array | None = None) -> pb.Array:
     a = np.asarray(a, order="C")  # not ascontiguousarray: it makes a 0-d array 1-d

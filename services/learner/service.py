@@ -20,7 +20,16 @@ import time
 from pathlib import Path
 
 from services.bus import trend_pb2 as pb
-from services.bus.codec import NO_PREFERENCE, BadMessage, DropCounter, decode_segment, encode_segment, label_to_y, parse
+from services.bus.codec import (
+    NO_PREFERENCE,
+    BadMessage,
+    DropCounter,
+    check_count,
+    decode_segment,
+    encode_segment,
+    label_to_y,
+    parse,
+)
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
@@ -376,6 +385,8 @@ class LearnerService:
                     raise BadMessage("wrong_run", ev.run)
                 if not math.isfinite(ev.episode_return):
                     raise BadMessage("non_finite", "episode_return")
+                check_count(ev.policy_env_steps, "policy_env_steps")
+                check_count(ev.policy_version, "policy_version")
             except BadMessage as e:
                 self.drops.add(f"eval:{e.reason}")
                 continue
