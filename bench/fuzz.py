@@ -245,7 +245,7 @@ def judge(kind: str, payload: bytes, cfg) -> str | None:
     """Why the receiving service would drop this (its reason, as it counts it), or None if it would
     accept it: the same codec calls and checks it makes."""
     from services.bus import trend_pb2 as pb
-    from services.bus.codec import BadMessage, check_count, decode_segment, label_to_y, parse
+    from services.bus.codec import MAX_ID, BadMessage, check_count, decode_segment, label_to_y, parse
 
     try:
         if kind == "segment":
@@ -272,7 +272,7 @@ def judge(kind: str, payload: bytes, cfg) -> str | None:
                 return "wrong_run"
             if q.task != TASK:
                 return "wrong_task"
-            check_count(q.id, "query id")
+            check_count(q.id, "query id", MAX_ID)
             decode_segment(q.seg0, RUN)
             decode_segment(q.seg1, RUN)
             return None

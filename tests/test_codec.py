@@ -115,9 +115,13 @@ def test_counts_beyond_two_to_the_53_are_damaged_messages():
     # A query id or step count that SQLite's signed 64-bit INTEGER and float metric steps cannot hold
     # exactly is dropped as out_of_range instead of crashing the labeller's store or the metrics sinks
     # (both happened under bench/fuzz.py before this check).
-    from services.bus.codec import MAX_COUNT, BadMessage, check_count
+    from services.bus.codec import MAX_COUNT, MAX_ID, BadMessage, check_count
 
-    assert check_count(MAX_COUNT, "id") == MAX_COUNT
+    assert check_count(MAX_COUNT, "steps") == MAX_COUNT
+    live_query_id = (1_797_320_000_000 << 20) + 5  # what a learner started today numbers its queries
+    assert check_count(live_query_id, "query id", MAX_ID) == live_query_id
+    with pytest.raises(BadMessage):
+        check_count(2**63, "query id", MAX_ID)
     for bad in (MAX_COUNT + 1, 2**63, 2**64 - 1):
         with pytest.raises(BadMessage) as e:
             check_count(bad, "id")

@@ -49,14 +49,15 @@ class DropCounter:
 
 
 # ---- counts ---------------------------------------------------------------------------------
-# Step counts, policy versions and query ids travel as uint64 but are stored in SQLite (signed 64-bit)
-# and logged as metric steps and floats: anything above 2^53 is exact in none of them, and no run
-# comes near it, so a larger value is a damaged or forged message.
+# Step counts and policy versions travel as uint64 but are logged as metric steps and floats: above
+# 2^53 they are exact in neither, and no run comes near it, so a larger value is a damaged or forged
+# message. Query ids (a learner's start time in ms << 20, ~2^60) only need to fit SQLite's INTEGER.
 MAX_COUNT = 2**53
+MAX_ID = 2**63 - 1
 
 
-def check_count(value: int, name: str) -> int:
-    if value > MAX_COUNT:
+def check_count(value: int, name: str, limit: int = MAX_COUNT) -> int:
+    if value > limit:
         raise BadMessage("out_of_range", f"{name}: {value}")
     return int(value)
 

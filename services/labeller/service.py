@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from services.bus import trend_pb2 as pb
-from services.bus.codec import BadMessage, DropCounter, check_count, decode_segment, parse
+from services.bus.codec import MAX_ID, BadMessage, DropCounter, check_count, decode_segment, parse
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
@@ -107,7 +107,7 @@ class LabellerService:
                 raise BadMessage("wrong_run", q.run)
             if q.task != self.cfg.env.task:
                 raise BadMessage("wrong_task", q.task)
-            check_count(q.id, "query id")  # stored as SQLite's signed 64-bit INTEGER
+            check_count(q.id, "query id", MAX_ID)  # stored as SQLite's signed 64-bit INTEGER
             decode_segment(q.seg0, self.cfg.run)  # validate before storing
             decode_segment(q.seg1, self.cfg.run)
         except BadMessage as e:
