@@ -13,9 +13,12 @@ from trend_core.runfolder import RunFolder
 
 pytestmark = pytest.mark.slow
 STEPS = 1500
-# The issue asked for 10%; it cannot hold: the service's rollouts use the actor's own generator, so
-# the returns are one seed's spread apart. Measured with this schedule over seven runs against the
-# (deterministic) reference: up 4.7, 14.5, 17.6, 17.9, 18.7, 19.0, 19.1% above train.
+# One run against one run, returns are a seed's spread apart: the service's rollouts draw action noise
+# from the actor's own generator. `trend train` alone spreads 15% (std/mean) from seed to seed here,
+# and seed 0's reference is its lowest draw: seven `trend up` runs of it came out 4.7-19.1% above.
+# The 10% comparison is made where it means something, over seeds: bench/parity.py (8 seeds: mean
+# returns 68.6 up vs 68.8 train, bench/results/parity_full.json). This bound only catches a broken
+# service.
 RETURN_TOLERANCE = 0.35
 
 
