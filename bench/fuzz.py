@@ -11,9 +11,9 @@ the labeller still labels a fresh query.
 Counts per message type: sent, valid (what the receiver's own checks, run here, accept), dropped
 (the receiver's drop counters; the actor exports none, so null there), accepted (segments: counted
 at the learner per actor id; others: sent - dropped), unaccounted (sent - dropped - accepted: lost
-between the wire and the checks). Crashes must be 0. The labeller's query drops also count the
-learner's own queries that carry an accepted fuzz segment whose physics is not finite (the learner
-keeps physics opaque; the labeller decodes it).
+between the wire and the checks). Crashes must be 0. The learner checks a segment's physics on
+arrival (it forwards it to the labeller unread), so none of its own queries carries physics that the
+labeller would reject.
 
     python bench/fuzz.py --quick      # < 1 minute: 25 mutants a type
     python bench/fuzz.py --n 400

@@ -126,3 +126,16 @@ def test_counts_beyond_two_to_the_53_are_damaged_messages():
         with pytest.raises(BadMessage) as e:
             check_count(bad, "id")
         assert e.value.reason == "out_of_range"
+
+
+def test_opaque_physics_is_still_checked_on_arrival():
+    seg = _real_segment()
+    m = encode_segment(seg, "r", "hammer-v3")
+    qvel = seg.physics.qvel.copy()
+    qvel[0, 0] = np.inf
+    m.physics.qvel.data = qvel.astype("<f8").tobytes()
+    with pytest.raises(BadMessage, match="non_finite"):
+        decode_segment(m, "r", physics=False)
+    m.physics.qvel.shape[0] = 3  # the wrong number of steps
+    with pytest.raises(BadMessage):
+        decode_segment(m, "r", physics=False)

@@ -60,3 +60,43 @@ def test_segments_behind_a_due_round_in_one_batch_are_all_kept(tmp_path):
     finally:
         actor.close()
         svc._close()
+
+
+def test_a_segment_whose_physics_is_not_finite_is_dropped_at_the_learner(tmp_path):
+    # The learner forwards physics to the labeller unread; unchecked, a NaN in it made the labeller
+    # drop the learner's whole query later, uncounted at the learner. Now it is dropped on arrival.
+    from trend_core.envs import MetaWorldEnv
+    from trend_core.segments import SegmentRecorder
+
+    endpoint = f"tcp/127.0.0.1:{_port()}"
+    cfg = load_service_config(write_config(tmp_path / "c.toml", steps=10_000), environ={},
+                              overrides={"bus": {"listen": [endpoint], "multicast_scouting": False},
+                                         "train": {"device": "cpu"}})
+    env = MetaWorldEnv(cfg.env.task, seed=0, episode_length=100)
+    rec, rng = SegmentRecorder(SEG), np.random.default_rng(0)
+    rec.start(env.reset(), env)
+    for _ in range(SEG):
+        a = rng.uniform(-1, 1, 4).astype(np.float32)
+        obs, r, s, _ = env.step(a)
+        rec.record(a, obs, r, s, env)
+    seg = rec.emit("actor-0", 0, 0)
+    good = encode_segment(seg, cfg.run, cfg.env.task, seq=0)
+    bad = encode_segment(seg, cfg.run, cfg.env.task, seq=1)
+    qpos = seg.physics.qpos.copy()
+    qpos[3, 0] = np.nan
+    bad.physics.qpos.data = qpos.astype("<f8").tobytes()
+    svc = LearnerService(cfg, tmp_path / "run")
+    svc._open()
+    actor = open_session(BusConfig(connect=[endpoint]))
+    try:
+        pub = actor.declare_publisher(Keys(cfg.run).segment("actor-0"))
+        wait_for(lambda: pub.matching_status.matching, 30, "the learner's segment subscriber")
+        pub.put(bad.SerializeToString())
+        pub.put(good.SerializeToString())
+        wait_for(lambda: svc.seg_inbox.q.qsize() == 2, 30, "both segments in the learner's inbox")
+        svc._drain_segments()
+        assert svc.drops.snapshot() == {"segment:non_finite": 1}
+        assert svc.received == {"actor-0": SEG} and len(svc.learner.replay) == SEG
+    finally:
+        actor.close()
+        svc._close()

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from services.bus import trend_pb2 as pb
-from services.bus.codec import BadMessage, DropCounter, encode_segment, parse
+from services.bus.codec import BadMessage, DropCounter, check_count, encode_segment, parse
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig, actor_seed_offset, resolve_actor_id
@@ -45,6 +45,7 @@ class ActorService:
         self.have_policy = False
         self.granted = 0
         self.learner_incarnation = -1
+        self.policy_incarnation = -1  # the incarnation of the learner that published our weights
         self.sent_steps = 0
         self.seq = 0
         self.episode = 0  # episodes finished
@@ -86,7 +87,12 @@ class ActorService:
             snap = parse(pb.PolicySnapshot, payload)
             if snap.run != self.cfg.run:
                 raise BadMessage("wrong_run", snap.run)
-            if snap.version <= self.version and self.have_policy:
+            check_count(snap.version, "policy version")
+            check_count(snap.env_steps, "policy env_steps")
+            # Newer means a higher version from the same learner incarnation; any snapshot from another
+            # incarnation (a restarted learner, rolled back to its checkpoint) replaces ours, so a stale
+            # or damaged high version cannot pin this actor to old weights.
+            if self.have_policy and snap.incarnation == self.policy_incarnation and snap.version <= self.version:
                 return
             state = torch.load(io.BytesIO(snap.weights), weights_only=True)  # tensors only: safe
             self.policy.load_state_dict(state)  # validates names and shapes against our network
@@ -99,6 +105,7 @@ class ActorService:
             self.drops.add(f"policy:bad_weights:{type(e).__name__}")
             return
         self.version, self.policy_env_steps, self.have_policy = int(snap.version), int(snap.env_steps), True
+        self.policy_incarnation = int(snap.incarnation)
 
     def _poll_inboxes(self) -> None:
         newest = None
@@ -217,7 +224,7 @@ class ActorService:
         if not self.have_policy:
             time.sleep(0.2)
             return
-        version, env_steps = self.version, self.policy_env_steps
+        version, env_steps, incarnation = self.version, self.policy_env_steps, self.policy_incarnation
         for _ in range(cfg.train.eval_episodes):
             obs, done, ok, ret, n = self.env.reset(), False, False, 0.0, 0
             while not done:
@@ -233,6 +240,8 @@ class ActorService:
                 return
         while not self.stop_requested and not self.learner_stop:
             self._poll_inboxes()
+            if self.policy_incarnation != incarnation:  # a restarted learner: its own first snapshot
+                return
             if self.version > version and self.policy_env_steps >= env_steps + cfg.train.eval_every:
                 return
             time.sleep(cfg.actor.eval_pause_s or 0.1)

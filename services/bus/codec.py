@@ -163,21 +163,27 @@ def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim:
     if acts.size and (acts.max() > 1.0 + 1e-6 or acts.min() < -1.0 - 1e-6):
         raise BadMessage("out_of_range", "actions outside [-1, 1]")
     phys = None
-    if m.HasField("physics") and not physics:
-        # Kept opaque: validated by whoever renders it (the labeller), forwarded as is otherwise.
-        phys = RawPhysics(m.physics)
-    elif m.HasField("physics"):
-        p = m.physics
-        phys = SegmentPhysics(
-            qpos=decode_array(p.qpos, "qpos", "<f8", (h + 1, None)),
-            qvel=decode_array(p.qvel, "qvel", "<f8", (h + 1, None)),
-            mocap_pos=decode_array(p.mocap_pos, "mocap_pos", "<f8", (h + 1, None, 3)),
-            mocap_quat=decode_array(p.mocap_quat, "mocap_quat", "<f8", (h + 1, None, 4)),
-            body_pos=decode_array(p.body_pos, "body_pos", "<f8", (None, 3)),
-            site_pos=decode_array(p.site_pos, "site_pos", "<f8", (None, 3)),
-        )
+    if m.HasField("physics"):
+        # Checked here either way, so a segment whose physics the labeller could not render is
+        # dropped where it arrives (and counted) instead of spoiling a query later; with
+        # physics=False (the learner never renders) it is then forwarded as received.
+        phys = decode_physics(m.physics, h)
+        if not physics:
+            phys = RawPhysics(m.physics)
     return Segment(obs=obs, actions=acts, rewards=rewards, successes=succ, terminals=term, actor=m.actor,
                    episode=int(m.episode), t0=int(m.t0), policy_version=int(m.policy_version), physics=phys)
+
+
+def decode_physics(p: pb.Physics, h: int) -> SegmentPhysics:
+    """A segment's MuJoCo state (h + 1 steps), every array checked for dtype, shape and finiteness."""
+    return SegmentPhysics(
+        qpos=decode_array(p.qpos, "qpos", "<f8", (h + 1, None)),
+        qvel=decode_array(p.qvel, "qvel", "<f8", (h + 1, None)),
+        mocap_pos=decode_array(p.mocap_pos, "mocap_pos", "<f8", (h + 1, None, 3)),
+        mocap_quat=decode_array(p.mocap_quat, "mocap_quat", "<f8", (h + 1, None, 4)),
+        body_pos=decode_array(p.body_pos, "body_pos", "<f8", (None, 3)),
+        site_pos=decode_array(p.site_pos, "site_pos", "<f8", (None, 3)),
+    )
 
 
 def parse(cls, payload: bytes):
