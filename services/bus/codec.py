@@ -78,8 +78,9 @@ _DTYPES = {d: np.dtype(d) for d in ALLOWED_DTYPES}
 
 
 def decode_array(msg: pb.Array, name: str, dtype: str | None = None, shape: tuple | None = None,
-                 finite: bool = True) -> np.ndarray:
-    """Validate and decode an Array. ``shape`` entries of None match any size. (Written lean: it
+                 finite: bool = True, copy: bool = True) -> np.ndarray:
+    """Validate and decode an Array. ``shape`` entries of None match any size; ``copy=False`` gives a
+    read-only view of the message's bytes (for checks whose result is dropped). (Written lean: it
     runs for every array of every message, so per-call Python overhead is the cost.)"""
     ds = msg.dtype
     dt = _DTYPES.get(ds)
@@ -99,7 +100,9 @@ def decode_array(msg: pb.Array, name: str, dtype: str | None = None, shape: tupl
             if e is not None and e != got:
                 raise BadMessage("bad_shape", f"{name}: {shp}, expected {shape}")
     try:
-        arr = np.frombuffer(data, dtype=dt).reshape(shp).copy()  # writable, independent of the message
+        arr = np.frombuffer(data, dtype=dt).reshape(shp)
+        if copy:
+            arr = arr.copy()  # writable, independent of the message
     except ValueError:  # a zero-size array whose other sides multiply past what numpy can index
         raise BadMessage("too_large", f"{name}: shape {shp}") from None
     # One reduction: a NaN or inf anywhere (or a sum overflowing float range) makes the sum non-finite.
@@ -167,22 +170,22 @@ def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim:
         # Checked here either way, so a segment whose physics the labeller could not render is
         # dropped where it arrives (and counted) instead of spoiling a query later; with
         # physics=False (the learner never renders) it is then forwarded as received.
-        phys = decode_physics(m.physics, h)
+        phys = decode_physics(m.physics, h) if physics else RawPhysics(m.physics)
         if not physics:
-            phys = RawPhysics(m.physics)
+            decode_physics(m.physics, h, copy=False)
     return Segment(obs=obs, actions=acts, rewards=rewards, successes=succ, terminals=term, actor=m.actor,
                    episode=int(m.episode), t0=int(m.t0), policy_version=int(m.policy_version), physics=phys)
 
 
-def decode_physics(p: pb.Physics, h: int) -> SegmentPhysics:
+def decode_physics(p: pb.Physics, h: int, copy: bool = True) -> SegmentPhysics:
     """A segment's MuJoCo state (h + 1 steps), every array checked for dtype, shape and finiteness."""
     return SegmentPhysics(
-        qpos=decode_array(p.qpos, "qpos", "<f8", (h + 1, None)),
-        qvel=decode_array(p.qvel, "qvel", "<f8", (h + 1, None)),
-        mocap_pos=decode_array(p.mocap_pos, "mocap_pos", "<f8", (h + 1, None, 3)),
-        mocap_quat=decode_array(p.mocap_quat, "mocap_quat", "<f8", (h + 1, None, 4)),
-        body_pos=decode_array(p.body_pos, "body_pos", "<f8", (None, 3)),
-        site_pos=decode_array(p.site_pos, "site_pos", "<f8", (None, 3)),
+        qpos=decode_array(p.qpos, "qpos", "<f8", (h + 1, None), copy=copy),
+        qvel=decode_array(p.qvel, "qvel", "<f8", (h + 1, None), copy=copy),
+        mocap_pos=decode_array(p.mocap_pos, "mocap_pos", "<f8", (h + 1, None, 3), copy=copy),
+        mocap_quat=decode_array(p.mocap_quat, "mocap_quat", "<f8", (h + 1, None, 4), copy=copy),
+        body_pos=decode_array(p.body_pos, "body_pos", "<f8", (None, 3), copy=copy),
+        site_pos=decode_array(p.site_pos, "site_pos", "<f8", (None, 3), copy=copy),
     )
 
 
