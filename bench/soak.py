@@ -73,10 +73,21 @@ def summarise(series: dict[str, list[tuple[float, int, int]]], t_warm: float) ->
             out[name] = {"samples": 0}
             continue
         rss_slope = slope_per_hour([(t, rss / MB) for t, rss, _ in after])
+        # The floor: each minute's smallest RSS. A checkpoint briefly holds a copy of the replay and
+        # the labels, so single samples ride on transients that grow with the data; a leak raises
+        # the floor too, a transient does not.
+        floors: dict[int, tuple[float, int]] = {}
+        for t, rss, _ in after:
+            m = int(t // 60)
+            if m not in floors or rss < floors[m][1]:
+                floors[m] = (t, rss)
+        floor_slope = slope_per_hour([(t, rss / MB) for t, rss in floors.values()])
         fd_slope = slope_per_hour([(t, float(fds)) for t, _, fds in after])
         out[name] = {"samples": len(after),
                      "rss_mb_first": round(after[0][1] / MB, 1), "rss_mb_last": round(after[-1][1] / MB, 1),
                      "rss_mb_per_hour": None if rss_slope is None else round(rss_slope, 1),
+                     "rss_mb_max": round(max(r[1] for r in after) / MB, 1),
+                     "rss_floor_mb_per_hour": None if floor_slope is None else round(floor_slope, 1),
                      "fds_first": after[0][2], "fds_last": after[-1][2],
                      "fds_per_hour": None if fd_slope is None else round(fd_slope, 1)}
     return out
@@ -113,17 +124,46 @@ def run_soak(work: Path, minutes: float, actors: int) -> dict:
         st = _status(la.run_dir)
     finally:
         la.stop()
+    with open(work / "series.jsonl", "w") as f:  # every sample, to re-fit or plot (--keep keeps it)
+        for name, rows in series.items():
+            f.write(json.dumps({"process": name, "t": [r[0] for r in rows], "rss": [r[1] for r in rows],
+                                "fds": [r[2] for r in rows]}) + "\n")
     orphans = leftovers(str(la.run_dir), groups)
     procs = summarise(series, warmup_s(total))
     worst = max((p.get("rss_mb_per_hour") or 0.0 for p in procs.values()), default=None)
+    worst_floor = max((p.get("rss_floor_mb_per_hour") or 0.0 for p in procs.values()), default=None)
     worst_fd = max((p.get("fds_per_hour") or 0.0 for p in procs.values()), default=None)
     return {"bench": "soak", "minutes": minutes, "actors": actors, "warmup_s": warmup_s(total), "processes": procs,
-            "max_rss_mb_per_hour": worst, "max_fds_per_hour": worst_fd, "unexpected_exits": exits,
+            "max_rss_mb_per_hour": worst, "max_rss_floor_mb_per_hour": worst_floor,
+            "max_fds_per_hour": worst_fd, "unexpected_exits": exits,
             "orphans": len(orphans), "env_steps": st.get("env_steps"), "labels": st.get("labels"),
             "reward_rounds": st.get("reward_rounds"),
             # the learner's replay and label set grow by design (bounded by capacity and budget)
             "env_steps_in_fit": st.get("env_steps", 0) - at_warm.get("env_steps", 0),
-            "labels_in_fit": st.get("labels", 0) - at_warm.get("labels", 0), "wall_s": round(time.time() - t0, 1)}
+            "labels_in_fit": st.get("labels", 0) - at_warm.get("labels", 0), "wall_s": round(time.time() - t0, 1),
+            "learner_data_mb_per_hour": _data_rate(st, at_warm, total - warmup_s(total))}
+
+
+def _data_rate(st: dict, at_warm: dict, fit_s: float) -> float | None:
+    """The learner's replay rows and stored pairs added in the fitted window, in MB an hour: the
+    growth its slope should show if nothing else grows."""
+    if not st or not at_warm or fit_s <= 0:
+        return None
+    row, pair = data_bytes()
+    added = (st.get("env_steps", 0) - at_warm.get("env_steps", 0)) * row + \
+        (st.get("labels", 0) - at_warm.get("labels", 0)) * pair
+    return round(added / MB / (fit_s / 3600), 1)
+
+
+def data_bytes(obs_dim: int = 39, act_dim: int = 4, seg_len: int = 20) -> tuple[int, int]:
+    """What one env step (a replay row) and one label (a stored pair) take in the learner's arrays."""
+    from trend_core.replay import ReplayBuffer
+    from trend_core.reward_training import PreferenceDataset
+
+    rb, pd = ReplayBuffer(obs_dim, act_dim, 1), PreferenceDataset(obs_dim, act_dim, seg_len, 1)
+    row = sum(a.nbytes for a in (rb.obs, rb.next_obs, rb.act, rb.reward, rb.not_done))
+    pair = sum(a.nbytes for a in (pd.obs, pd.act, pd.y, pd.y_true))
+    return row, pair
 
 
 def _status(run_dir: Path) -> dict:
@@ -147,11 +187,13 @@ def main() -> None:
         with tempfile.TemporaryDirectory(prefix="trend-soak-") as d:
             res = run_soak(Path(d), minutes, actors)
     res["quick"] = a.quick
-    print(f"{'process':<10} {'RSS MB':>15} {'MB/h':>8} {'fds':>9} {'fds/h':>8}")
+    print(f"{'process':<10} {'RSS MB':>15} {'MB/h':>8} {'floor MB/h':>10} {'fds':>9} {'fds/h':>8}")
     for name, p in res["processes"].items():
         if p.get("samples"):
             print(f"{name:<10} {p['rss_mb_first']:>7}->{p['rss_mb_last']:<7} {p['rss_mb_per_hour']!s:>8} "
-                  f"{p['fds_first']:>4}->{p['fds_last']:<4} {p['fds_per_hour']!s:>8}")
+                  f"{p['rss_floor_mb_per_hour']!s:>10} {p['fds_first']:>4}->{p['fds_last']:<4} "
+                  f"{p['fds_per_hour']!s:>8}")
+    print(f"learner's data (replay rows + stored pairs) in the fitted window: {res['learner_data_mb_per_hour']} MB/h")
     print(f"{res['minutes']} min, {res['actors']} actors, warm-up {res['warmup_s']:.0f} s | env steps "
           f"{res['env_steps']} | exits {res['unexpected_exits'] or 'none'} | orphans {res['orphans']}")
     emit(res)
