@@ -62,6 +62,10 @@ torch_threads = 1
 [learner]
 publish_every = 50
 label_timeout_s = 5
+# Accepted fuzz segments count as env steps that earn updates; with lockstep credits the real actor
+# would then wait for the learner to work them off (minutes on a loaded machine), and the check
+# that its segments still arrive would time out for a reason that is not the fuzz's subject.
+credit_slack = 100_000_000
 status_every_s = 0.3
 [actor]
 policy_wait_s = 2
@@ -212,9 +216,12 @@ def structured(rng: random.Random, kind: str, payload: bytes) -> tuple[str, byte
         else:
             m.query_id, m.seq = rng.choice([(2**64 - 1, 1), (7, 2**64 - 1)])
     elif kind == "policy":
-        how = rng.choice(["wrong_run", "garbage_weights", "truncated_weights", "other_network"])
+        how = rng.choice(["wrong_run", "garbage_weights", "truncated_weights", "other_network", "huge_version"])
         if how == "wrong_run":
             m.run = "other-run"
+        elif how == "huge_version":  # valid weights under a version no count reaches: must not pin the actor
+            m.version = rng.choice([2**53 + 1, 2**63, 2**64 - 1])
+            return how, m.SerializeToString()
         elif how == "garbage_weights":
             m.weights = rng.randbytes(rng.randint(0, 4096))
         elif how == "truncated_weights":
@@ -284,13 +291,16 @@ def judge(kind: str, payload: bytes, cfg) -> str | None:
             snap = parse(pb.PolicySnapshot, payload)
             if snap.run != RUN:
                 return "wrong_run"
+            check_count(snap.version, "policy version")
+            check_count(snap.env_steps, "policy env_steps")
             sc = cfg.sac
             net = PolicyNet(OBS_DIM, ACT_DIM, sc.hidden, sc.layers, sc.log_std_min, sc.log_std_max)
             try:
-                net.load_state_dict(torch.load(io.BytesIO(snap.weights), weights_only=True))
+                state = torch.load(io.BytesIO(snap.weights), weights_only=True)
+                net.load_state_dict(state)
             except Exception as e:  # noqa: BLE001 (what the actor counts as bad_weights)
                 return f"bad_weights:{type(e).__name__}"
-            return None
+            return None if all(bool(torch.isfinite(v).all()) for v in state.values()) else "non_finite"
         return None if parse(pb.Control, payload).run == RUN else "wrong_run"
     except BadMessage as e:
         return e.reason

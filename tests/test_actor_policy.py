@@ -38,7 +38,12 @@ def test_versions_count_within_one_learner_incarnation(tmp_path):
     assert (actor.version, _weight(actor)) == (120, 0.1)
     actor._adopt(_snapshot(cfg, 119, incarnation=1, fill=0.2))  # older, same learner: ignored
     assert (actor.version, _weight(actor)) == (120, 0.1)
-    # The learner restarted from its checkpoint at version 100: its snapshots replace ours at once.
+    # A snapshot from a learner the control stream has not announced is not adopted...
+    actor._adopt(_snapshot(cfg, 500, incarnation=7, fill=0.9))
+    assert (actor.version, _weight(actor)) == (120, 0.1)
+    # ...but once it says the learner restarted (from its checkpoint at version 100), that learner's
+    # snapshots replace ours at once, though their versions are lower.
+    actor.learner_incarnation = 2  # what a Control message of the new incarnation sets
     actor._adopt(_snapshot(cfg, 101, incarnation=2, fill=0.3))
     assert (actor.version, actor.policy_env_steps, _weight(actor)) == (101, 1010, 0.3)
     actor._adopt(_snapshot(cfg, 102, incarnation=2, fill=0.4))
@@ -54,3 +59,12 @@ def test_a_huge_version_is_dropped_and_cannot_pin_the_actor(tmp_path):
     assert actor.drops.snapshot() == {"policy:out_of_range": 1}
     actor._adopt(_snapshot(cfg, 6, incarnation=1, fill=0.2))
     assert (actor.version, _weight(actor)) == (6, 0.2)
+
+
+def test_weights_that_are_not_finite_are_dropped(tmp_path):
+    cfg = load_service_config(write_config(tmp_path / "c.toml"), environ={})
+    actor = ActorService(cfg)
+    actor._adopt(_snapshot(cfg, 5, incarnation=1, fill=0.1))
+    actor._adopt(_snapshot(cfg, 6, incarnation=1, fill=float("nan")))
+    assert actor.drops.snapshot() == {"policy:non_finite": 1}
+    assert (actor.version, _weight(actor)) == (5, 0.1)

@@ -89,13 +89,20 @@ class ActorService:
                 raise BadMessage("wrong_run", snap.run)
             check_count(snap.version, "policy version")
             check_count(snap.env_steps, "policy env_steps")
-            # Newer means a higher version from the same learner incarnation; any snapshot from another
-            # incarnation (a restarted learner, rolled back to its checkpoint) replaces ours, so a stale
-            # or damaged high version cannot pin this actor to old weights.
-            if self.have_policy and snap.incarnation == self.policy_incarnation and snap.version <= self.version:
-                return
+            # Versions are compared within one learner incarnation. A snapshot from another one replaces
+            # ours only if it is the learner the control stream says is running now (a restart rolls
+            # versions back to its checkpoint's), so neither a stale high version nor a stray snapshot
+            # can pin this actor to old weights or swap in foreign ones.
+            if self.have_policy:
+                if snap.incarnation == self.policy_incarnation:
+                    if snap.version <= self.version:
+                        return
+                elif snap.incarnation != self.learner_incarnation:
+                    return
             state = torch.load(io.BytesIO(snap.weights), weights_only=True)  # tensors only: safe
             self.policy.load_state_dict(state)  # validates names and shapes against our network
+            if not all(bool(torch.isfinite(v).all()) for v in state.values()):
+                raise BadMessage("non_finite", "policy weights")
             sc = self.cfg.sac
             self.np_policy = NumpyPolicy(state, sc.log_std_min, sc.log_std_max, seed=self.seed + int(snap.version))
         except BadMessage as e:
@@ -111,8 +118,11 @@ class ActorService:
         newest = None
         for _k, payload in self.policy_inbox.drain():
             newest = payload
+        self._read_controls()  # first: a restarted learner's incarnation, before its weights
         if newest is not None:
             self._adopt(newest)
+
+    def _read_controls(self) -> None:
         for _k, payload in self.control_inbox.drain():
             try:
                 c = parse(pb.Control, payload)
