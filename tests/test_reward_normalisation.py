@@ -10,10 +10,11 @@ from trend_core.segments import Segment
 OBS, ACT, H = 6, 2, 10
 
 
-def _learner(normalize: str) -> TrendLearner:
+def _learner(normalize: str, pessimism: float = 0.0) -> TrendLearner:
     cfg = load_config(environ={}, overrides={
         "reward": {"hidden": 16, "segment_length": H, "epochs": 2}, "query": {"per_round": 8, "budget": 64},
-        "sac": {"hidden": 16, "batch_size": 8, "seed_steps": 0, "reward_normalize": normalize},
+        "sac": {"hidden": 16, "batch_size": 8, "seed_steps": 0, "reward_normalize": normalize,
+                "reward_pessimism": pessimism},
         "bc": {"enabled": False},
         "train": {"device": "cpu"}})
     return TrendLearner(cfg, OBS, ACT)
@@ -97,3 +98,21 @@ def test_reward_quality_measures_ranking_against_the_true_returns():
     assert good["reward_true_pair_acc"] > 0.65 and good["reward_true_corr"] > 0.5
     assert bad["reward_true_pair_acc"] < 0.35 and bad["reward_true_corr"] < -0.5
     assert good["reward_std"] > 0
+
+
+def test_a_pessimistic_reward_is_the_members_mean_less_beta_spreads_and_off_it_is_the_mean():
+    import torch
+
+    plain, pess = _learner("none"), _learner("none", pessimism=2.0)
+    _one_round(plain, np.random.default_rng(4))
+    _one_round(pess, np.random.default_rng(4))
+    n = len(pess.replay)
+    obs, act = pess.replay.obs[:n], pess.replay.act[:n]
+    with torch.no_grad():
+        members = torch.stack([m(torch.as_tensor(obs), torch.as_tensor(act)) for m in pess.ensemble.members])
+    expected = (members.mean(0) - 2.0 * members.std(0)).numpy()
+    np.testing.assert_allclose(pess.replay.reward[:n], expected, rtol=1e-5, atol=1e-6)
+    assert (pess.replay.reward[:n] < pess.reward_of(obs, act)).all()  # the members never agree exactly
+    # Off (the default), SAC's reward is the ensemble mean itself, bit for bit.
+    m = len(plain.replay)
+    assert np.array_equal(plain.replay.reward[:m], plain.reward_of(plain.replay.obs[:m], plain.replay.act[:m]))

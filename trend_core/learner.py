@@ -108,14 +108,19 @@ class TrendLearner:
         return -1
 
     @torch.no_grad()
-    def reward_of(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
-        """r_hat: the ensemble-mean learned reward."""
+    def reward_of(self, obs: np.ndarray, act: np.ndarray, pessimism: float = 0.0) -> np.ndarray:
+        """r_hat: the ensemble-mean learned reward (minus ``pessimism`` standard deviations of the
+        members', see RewardEnsemble.reward)."""
         return self.ensemble.reward(torch.as_tensor(obs, device=self.device),
-                                    torch.as_tensor(act, device=self.device)).cpu().numpy()
+                                    torch.as_tensor(act, device=self.device), pessimism).cpu().numpy()
+
+    def sac_reward(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """r_hat as SAC gets it before normalisation: pessimistic when sac.reward_pessimism > 0."""
+        return self.reward_of(obs, act, self.cfg.sac.reward_pessimism)
 
     def policy_reward(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """The reward SAC trains on: r_hat, normalised when sac.reward_normalize says so."""
-        return self._normalised(self.reward_of(obs, act))
+        return self._normalised(self.sac_reward(obs, act))
 
     def _normalised(self, r_hat: np.ndarray) -> np.ndarray:
         shift, scale = self.reward_norm
@@ -209,7 +214,7 @@ class TrendLearner:
         """One reward round on every label so far, then relabel replay (and demos) with r_hat."""
         stats = self.reward_trainer.train_round(self.prefs)
         self.reward_rounds += 1
-        self.replay.relabel(self.reward_of)
+        self.replay.relabel(self.sac_reward)
         if self.cfg.sac.reward_normalize == "std" and len(self.replay):
             r = self.replay.reward[: len(self.replay)]
             self.reward_norm = (float(r.mean()), max(float(r.std()), 1e-6))

@@ -77,9 +77,14 @@ class RewardEnsemble(nn.Module):
         return len(self.members)
 
     @torch.no_grad()
-    def reward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """Ensemble-mean r_hat, used to relabel the replay buffer."""
-        return torch.stack([m(obs, act) for m in self.members]).mean(0)
+    def reward(self, obs: torch.Tensor, act: torch.Tensor, pessimism: float = 0.0) -> torch.Tensor:
+        """Ensemble-mean r_hat, used to relabel the replay buffer. With ``pessimism`` = beta > 0
+        (beyond the paper, sac.reward_pessimism): mean - beta * std over the members, so the policy
+        is not drawn to where the models disagree, i.e. where their labels did not reach."""
+        r = torch.stack([m(obs, act) for m in self.members])
+        if pessimism > 0:
+            return r.mean(0) - pessimism * r.std(0)
+        return r.mean(0)
 
     @torch.no_grad()
     def preference_probs(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
