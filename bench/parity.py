@@ -25,42 +25,13 @@ from _common import emit
 
 from services.config import load_service_config
 from services.launcher import Launcher
+from tests.svc_helpers import write_config
 from trend_core.driver import Trainer
 from trend_core.runfolder import RunFolder
 
-# tests/svc_helpers.py's tiny run (100-step episodes, 32-unit nets), with one lockstep actor.
-CONFIG = """
-run = "parity"
-[env]
-episode_length = 100
-[reward]
-hidden = 32
-segment_length = 20
-epochs = 2
-[query]
-interval_steps = 200
-per_round = 20
-budget = 400
-[sac]
-batch_size = 32
-hidden = 32
-seed_steps = 100
-[bc]
-pretrain_steps = 20
-[train]
-seed = {seed}
-total_steps = {steps}
-eval_every = 200
-eval_episodes = 2
-torch_threads = 1
-[learner]
-publish_every = 40
-label_timeout_s = 30
-credit_slack = 20
-status_every_s = 0.3
-[actor]
-policy_wait_s = 5
-"""
+# The parity test's own tiny run (tests/svc_helpers.py: 100-step episodes, 32-unit nets), with one
+# lockstep actor, so this measures exactly what tests/test_parity.py checks, seed by seed.
+SLACK, LABEL_TIMEOUT_S = 20, 30
 
 
 def _records(path: Path, kind: str) -> list[dict]:
@@ -73,16 +44,17 @@ def _records(path: Path, kind: str) -> list[dict]:
 
 
 def one_seed(seed: int, steps: int, root: Path) -> dict:
-    conf = root / f"s{seed}.toml"
-    conf.write_text(CONFIG.format(seed=seed, steps=steps))
+    conf = write_config(root / f"s{seed}.toml", run="parity", steps=steps, slack=SLACK, label_timeout=LABEL_TIMEOUT_S)
     t0 = time.time()
-    la = Launcher(str(conf), root / f"up{seed}", actors=1, steps=steps, extra_env={"MUJOCO_GL": "egl"})
+    la = Launcher(str(conf), root / f"up{seed}", actors=1, steps=steps, extra_env={"MUJOCO_GL": "egl"},
+                  overrides=[f"train.seed={seed}"])
     rc = la.run(display=False, max_wall_s=600)
     if rc != 0:
         raise RuntimeError(f"trend up exited {rc} for seed {seed}; logs in {la.run_dir / 'logs'}")
     up_s = time.time() - t0
     t0 = time.time()
-    tr = Trainer(load_service_config(conf, environ={}), root / f"train{seed}", progress=False)
+    tr = Trainer(load_service_config(conf, environ={}, overrides={"train": {"seed": seed}}), root / f"train{seed}",
+                 progress=False)
     tr.train()
     tr.close()
     train_s = time.time() - t0

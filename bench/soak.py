@@ -130,6 +130,9 @@ def run_soak(work: Path, minutes: float, actors: int) -> dict:
                                 "fds": [r[2] for r in rows]}) + "\n")
     orphans = leftovers(str(la.run_dir), groups)
     procs = summarise(series, warmup_s(total))
+    # the learner's replay and label set grow by design (bounded by capacity and budget)
+    steps_in_fit = st.get("env_steps", 0) - at_warm.get("env_steps", 0)
+    labels_in_fit = st.get("labels", 0) - at_warm.get("labels", 0)
     worst = max((p.get("rss_mb_per_hour") or 0.0 for p in procs.values()), default=None)
     worst_floor = max((p.get("rss_floor_mb_per_hour") or 0.0 for p in procs.values()), default=None)
     worst_fd = max((p.get("fds_per_hour") or 0.0 for p in procs.values()), default=None)
@@ -138,21 +141,18 @@ def run_soak(work: Path, minutes: float, actors: int) -> dict:
             "max_fds_per_hour": worst_fd, "unexpected_exits": exits,
             "orphans": len(orphans), "env_steps": st.get("env_steps"), "labels": st.get("labels"),
             "reward_rounds": st.get("reward_rounds"),
-            # the learner's replay and label set grow by design (bounded by capacity and budget)
-            "env_steps_in_fit": st.get("env_steps", 0) - at_warm.get("env_steps", 0),
-            "labels_in_fit": st.get("labels", 0) - at_warm.get("labels", 0), "wall_s": round(time.time() - t0, 1),
-            "learner_data_mb_per_hour": _data_rate(st, at_warm, total - warmup_s(total))}
+            "env_steps_in_fit": steps_in_fit, "labels_in_fit": labels_in_fit, "wall_s": round(time.time() - t0, 1),
+            "learner_data_mb_per_hour": _data_rate(steps_in_fit, labels_in_fit, total - warmup_s(total))
+            if st and at_warm else None}
 
 
-def _data_rate(st: dict, at_warm: dict, fit_s: float) -> float | None:
+def _data_rate(steps: int, labels: int, fit_s: float) -> float | None:
     """The learner's replay rows and stored pairs added in the fitted window, in MB an hour: the
     growth its slope should show if nothing else grows."""
-    if not st or not at_warm or fit_s <= 0:
+    if fit_s <= 0:
         return None
     row, pair = data_bytes()
-    added = (st.get("env_steps", 0) - at_warm.get("env_steps", 0)) * row + \
-        (st.get("labels", 0) - at_warm.get("labels", 0)) * pair
-    return round(added / MB / (fit_s / 3600), 1)
+    return round((steps * row + labels * pair) / MB / (fit_s / 3600), 1)
 
 
 def data_bytes(obs_dim: int = 39, act_dim: int = 4, seg_len: int = 20) -> tuple[int, int]:

@@ -168,11 +168,12 @@ def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim:
     phys = None
     if m.HasField("physics"):
         # Checked here either way, so a segment whose physics the labeller could not render is
-        # dropped where it arrives (and counted) instead of spoiling a query later; with
-        # physics=False (the learner never renders) it is then forwarded as received.
-        phys = decode_physics(m.physics, h) if physics else RawPhysics(m.physics)
-        if not physics:
+        # dropped where it arrives (and counted) instead of spoiling a query later.
+        if physics:
+            phys = decode_physics(m.physics, h)
+        else:  # the learner never renders: checked on views, then forwarded as received
             decode_physics(m.physics, h, copy=False)
+            phys = RawPhysics(m.physics)
     return Segment(obs=obs, actions=acts, rewards=rewards, successes=succ, terminals=term, actor=m.actor,
                    episode=int(m.episode), t0=int(m.t0), policy_version=int(m.policy_version), physics=phys)
 
