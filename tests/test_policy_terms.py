@@ -21,7 +21,7 @@ def test_bc_term_is_squared_distance_of_the_mean_action_summed_over_dims():
         actor.net[-1].bias.zero_()
     obs = torch.randn(2, 3)
     act = torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.5, 0.5, 0.0, 0.0]])
-    assert float(bc_loss(actor, obs, act).detach()) == pytest.approx((1.0 + 0.5) / 2)
+    assert float(bc_loss(actor.mean_action(obs), act).detach()) == pytest.approx((1.0 + 0.5) / 2)
 
 
 def test_soft_bellman_target_uses_the_smaller_twin_and_the_entropy_bonus():
@@ -55,7 +55,7 @@ def test_bc_regulariser_pulls_the_policy_to_the_demo_action():
         for _ in range(300):
             sac.update(batch, obs, obs, demo_act, lambda_bc=lam)
         with torch.no_grad():
-            dist[lam] = float(bc_loss(sac.actor, obs, demo_act))
+            dist[lam] = float(bc_loss(sac.actor.mean_action(obs), demo_act))
     assert dist[4.0] < 0.1 < dist[0.0]
 
 
@@ -105,7 +105,7 @@ def _bc_distance_after_updates(q_scale: float, q_normalize: bool) -> float:
     for _ in range(200):
         sac.update(batch, obs, obs, demo_act, lambda_bc=4.0, q_normalize=q_normalize)
     with torch.no_grad():
-        return float(bc_loss(sac.actor, obs, demo_act))
+        return float(bc_loss(sac.actor.mean_action(obs), demo_act))
 
 
 def test_q_normalisation_makes_the_bc_weight_independent_of_the_reward_scale():
@@ -139,11 +139,11 @@ def test_q_filter_keeps_only_demo_states_where_the_critic_rates_the_demo_action_
     critic = _ConstCritic(torch.tensor([0.5, 0.5]))
     obs = torch.randn(3, 3)
     demo = torch.tensor([[0.5, 0.5], [0.9, -0.9], [0.2, 0.3]])  # better, worse, better than the policy's 0
-    assert q_filter(critic, actor, obs, demo).tolist() == [1.0, 0.0, 1.0]
+    assert q_filter(critic, obs, demo, actor.mean_action(obs)).tolist() == [1.0, 0.0, 1.0]
     # the filtered BC term: rows that are kept, averaged over the whole demo batch
-    keep = q_filter(critic, actor, obs, demo)
+    keep = q_filter(critic, obs, demo, actor.mean_action(obs))
     expected = ((0.5**2 + 0.5**2) + 0 + (0.2**2 + 0.3**2)) / 3
-    assert float(bc_loss(actor, obs, demo, keep).detach()) == pytest.approx(expected)
+    assert float(bc_loss(actor.mean_action(obs), demo, keep).detach()) == pytest.approx(expected)
 
 
 def test_q_filtered_bc_lets_go_of_a_demo_the_critic_rates_below_the_policy():

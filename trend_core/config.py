@@ -65,6 +65,9 @@ class RewardConfig(_Section):
     lr_warmup_labels: int | None = Field(None, ge=1)
     segment_length: int = Field(50, ge=2, le=500)
     bf16: bool = False  # bf16 autocast for reward training (CPU/GPU)
+    # torch.compile the ensemble's training forward pass (trend_core/kernels.py; eager where it
+    # cannot compile). Same results up to the last bits; ~0.7x the epoch time on a 2-core CPU.
+    compile: bool = True
     # Beyond the paper: start every round from freshly initialised models (new seeds per round) and
     # train on all labels so far. Models carried across rounds select the pairs that agree with what
     # they already learned; fresh ones (with selection.keep_rate_warmup_epochs) judge each round anew.

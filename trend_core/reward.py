@@ -12,15 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-
-def mlp(inp: int, out: int, hidden: int, layers: int, act: type[nn.Module] = nn.ReLU) -> nn.Sequential:
-    mods: list[nn.Module] = []
-    d = inp
-    for _ in range(layers):
-        mods += [nn.Linear(d, hidden), act()]
-        d = hidden
-    mods.append(nn.Linear(d, out))
-    return nn.Sequential(*mods)
+from trend_core.nets import EnsembleLinear, mlp
 
 
 class RewardModel(nn.Module):
@@ -62,26 +54,62 @@ def prob_second_preferred(returns: torch.Tensor) -> torch.Tensor:
 
 
 class RewardEnsemble(nn.Module):
-    """K reward models with different initialisations (seeded per member)."""
+    """K reward models with different initialisations (seeded per member), held as one module with
+    batched weights: one matmul per layer trains or evaluates all K (as SAC's twin critics).
+
+    Member k starts exactly where ``RewardModel`` seeded with ``seed * 1000 + k`` would, and
+    ``members[k]`` is member k alone, a callable like a RewardModel."""
 
     def __init__(self, obs_dim: int, act_dim: int, k: int = 3, hidden: int = 256, layers: int = 3,
                  seed: int = 0):
         super().__init__()
-        members = []
+        dims = [obs_dim + act_dim] + [hidden] * layers + [1]
+        self.layers = nn.ModuleList(EnsembleLinear(k, a, b) for a, b in zip(dims[:-1], dims[1:], strict=True))
+        self.k = k
         for i in range(k):
             torch.manual_seed(seed * 1000 + i)  # different init per member: source of diversity
-            members.append(RewardModel(obs_dim, act_dim, hidden, layers))
-        self.members = nn.ModuleList(members)
+            self.init_member(i)
+        self.members = tuple(_Member(self, i) for i in range(k))
 
     def __len__(self) -> int:
-        return len(self.members)
+        return self.k
+
+    def init_member(self, i: int) -> None:
+        """Fresh weights for member i from the global torch RNG, drawn as RewardModel draws them."""
+        for layer in self.layers:
+            inp, out = layer.weight.shape[1:]
+            layer.set_member(i, nn.Linear(inp, out, device=layer.weight.device))
+
+    def _hidden(self, x: torch.Tensor, i: int | None) -> torch.Tensor:
+        for j, layer in enumerate(self.layers):
+            x = layer(x) if i is None else layer.member(i, x)
+            if j < len(self.layers) - 1:
+                x = F.leaky_relu(x, inplace=True)  # on the matmul output: no new buffer
+        return torch.tanh(x).squeeze(-1)
+
+    def forward_each(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Member k on its own inputs obs[k], act[k]: (K, ..., d) -> (K, ...) per-step rewards."""
+        x = torch.cat([obs, act], dim=-1)
+        lead = x.shape[:-1]
+        return self._hidden(x.reshape(self.k, -1, x.shape[-1]), None).reshape(lead)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Every member on the same inputs: (..., d) -> (K, ...) per-step rewards."""
+        x = torch.cat([obs, act], dim=-1)
+        lead = x.shape[:-1]
+        x = x.reshape(1, -1, x.shape[-1]).expand(self.k, -1, -1)
+        return self._hidden(x, None).reshape(self.k, *lead)
+
+    def member_forward(self, i: int, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Member i alone: (..., d) -> (...) per-step rewards."""
+        return self._hidden(torch.cat([obs, act], dim=-1), i)
 
     @torch.no_grad()
     def reward(self, obs: torch.Tensor, act: torch.Tensor, pessimism: float = 0.0) -> torch.Tensor:
         """Ensemble-mean r_hat, used to relabel the replay buffer. With ``pessimism`` = beta > 0
         (beyond the paper, sac.reward_pessimism): mean - beta * std over the members, so the policy
         is not drawn to where the models disagree, i.e. where their labels did not reach."""
-        r = torch.stack([m(obs, act) for m in self.members])
+        r = self(obs, act)
         if pessimism > 0:
             return r.mean(0) - pessimism * r.std(0)
         return r.mean(0)
@@ -89,7 +117,34 @@ class RewardEnsemble(nn.Module):
     @torch.no_grad()
     def preference_probs(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """P[sigma_1 > sigma_0] per member: (K, N). obs: (N, 2, H, obs_dim)."""
-        return torch.stack([prob_second_preferred(segment_returns(m, obs, act)) for m in self.members])
+        return torch.softmax(self(obs, act).sum(-1), dim=-1)[..., 1]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        _stack_member_weights(state_dict, prefix, self.k, len(self.layers))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+class _Member:
+    """Member i of an ensemble as a callable (obs, act) -> per-step reward."""
+
+    def __init__(self, ensemble: RewardEnsemble, i: int):
+        self.ensemble, self.i = ensemble, i
+
+    def __call__(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.ensemble.member_forward(self.i, obs, act)
+
+
+def _stack_member_weights(state: dict, prefix: str, k: int, n_layers: int) -> None:
+    """Checkpoints from before the batched ensemble hold K RewardModels (members.i.net.2j.weight,
+    nn.Linear layout): stack them into layers.j (in place), so those runs resume."""
+    old = f"{prefix}members.0.net.0.weight"
+    if old not in state:
+        return
+    for j in range(n_layers):
+        w = [state.pop(f"{prefix}members.{i}.net.{2 * j}.weight") for i in range(k)]
+        b = [state.pop(f"{prefix}members.{i}.net.{2 * j}.bias") for i in range(k)]
+        state[f"{prefix}layers.{j}.weight"] = torch.stack([x.T for x in w])
+        state[f"{prefix}layers.{j}.bias"] = torch.stack(b).unsqueeze(1)
 
 
 def ranking_agreement(true_returns: np.ndarray, pred_returns: np.ndarray) -> tuple[float, float]:

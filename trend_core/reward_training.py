@@ -3,6 +3,9 @@
 Each model draws its own minibatch order (diversity through sample order, as the paper asks).
 For model k's minibatch the selector ranks the pairs with every model's loss on that same
 minibatch, so "peer j's small-loss pairs" are always judged on the data model k is about to use.
+The K models step together: one batched forward over the K minibatches (model k on its own), the
+K selections, one backward of the summed losses and one optimiser step; each model's gradient is
+its own loss's, since no parameter is shared. Statistics stay on the device until the epoch ends.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import numpy as np
 import torch
 
 from trend_core.config import RewardConfig, SelectionConfig
+from trend_core.kernels import MaybeCompiled, adam
 from trend_core.reward import (
     RewardEnsemble,
     binary_preference_loss,
@@ -80,12 +84,17 @@ class RewardTrainer:
         self.selection = selection
         self.device = device
         self.selector = make_selector(selection)
-        self.opts = [torch.optim.Adam(m.parameters(), lr=cfg.lr) for m in ensemble.members]
+        # One Adam over the batched weights: Adam is elementwise, so this is K per-model Adams.
+        self.opt = adam(ensemble.parameters(), cfg.lr)
+        self._forward_each = MaybeCompiled(ensemble.forward_each, cfg.compile, self._probe_inputs)
         self.rounds = 0
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.epochs_done = 0
-        self._cache = np.full((len(ensemble), 0), np.nan, np.float32)  # last P[s1 > s0] per model and pair
+        # Each model's last P[s1 > s0] per pair (on the device), and where it has one (on the host,
+        # so checking it costs no device sync).
+        self._cache = torch.full((len(ensemble), 0), float("nan"), device=device)
+        self._seen = np.zeros((len(ensemble), 0), bool)
 
     def _autocast(self):
         if self.cfg.bf16:
@@ -125,88 +134,99 @@ class RewardTrainer:
         ramps its reward optimiser over the first third of its feedback budget)."""
         warm = self.cfg.lr_warmup_labels
         lr = self.cfg.lr if not warm else self.cfg.lr * min(1.0, max(labels, 1) / warm)
-        for opt in self.opts:
-            for group in opt.param_groups:
-                group["lr"] = lr
+        for group in self.opt.param_groups:
+            group["lr"] = lr
 
     def _reinitialise(self) -> None:
         """Fresh weights (seeded by run seed, round and member), fresh optimisers, empty peer cache;
         the global torch RNG is left as it was, so the rest of the run is unaffected."""
         cuda = [self.device.index or 0] if self.device.type == "cuda" else []
         with torch.random.fork_rng(devices=cuda):
-            for i, m in enumerate(self.ensemble.members):
+            for i in range(len(self.ensemble)):
                 torch.manual_seed(self.seed * 1_000_003 + self.rounds * 1000 + i)
-                for layer in m.modules():
-                    if isinstance(layer, torch.nn.Linear):
-                        layer.reset_parameters()
-        self.opts = [torch.optim.Adam(m.parameters(), lr=self.cfg.lr) for m in self.ensemble.members]
-        self._cache[:] = np.nan
+                self.ensemble.init_member(i)
+        self.opt = adam(self.ensemble.parameters(), self.cfg.lr)
+        self._seen[:] = False
+
+    def _probe_inputs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Small stand-in minibatches (K, 4 pairs, 2, 3 steps, dim) for the compiled forward's self-test."""
+        k, d_in = len(self.ensemble), self.ensemble.layers[0].weight.shape[1]
+        obs = torch.zeros(k, 4, 2, 3, d_in - 1, device=self.device)
+        return obs, torch.zeros(k, 4, 2, 3, 1, device=self.device)
+
+    def _grow_cache(self, n: int) -> None:
+        """Room in the peer-prediction cache for n pairs (grown with the dataset; unseen = not cached)."""
+        k, have = self._cache.shape
+        if have >= n:
+            return
+        size = max(n, 2 * have)
+        grown = torch.full((k, size), float("nan"), device=self.device)
+        grown[:, :have] = self._cache
+        seen = np.zeros((k, size), bool)
+        seen[:, :have] = self._seen
+        self._cache, self._seen = grown, seen
 
     def train_epoch(self, data: PreferenceDataset, epoch: int) -> dict[str, float]:
         n, bs, k_models = len(data), self.cfg.batch_size, len(self.ensemble)
-        if self._cache.shape[1] < n:  # grow the peer-prediction cache with the dataset (NaN = unseen)
-            grown = np.full((k_models, max(n, 2 * self._cache.shape[1])), np.nan, np.float32)
-            grown[:, : self._cache.shape[1]] = self._cache
-            self._cache = grown
+        self._grow_cache(n)
         if n == 0:
             return {"acc": 0.0, "acc_selected": 0.0, "loss": 0.0, "selected_frac": 0.0, "clean_ratio": float("nan")}
-        perms = [self.rng.permutation(n) for _ in range(k_models)]
-        correct = total = 0
-        sel_correct = sel_total = 0
-        loss_sum = 0.0
-        kept = slots = clean = known = 0
+        perms = np.stack([self.rng.permutation(n) for _ in range(k_models)])  # (K, n): each its own order
+        rows = np.arange(k_models)[:, None]
+        dev = self.device
+        # loss, correct, total, sel_correct, sel_total, kept, clean, known: summed over the epoch
+        sums = torch.zeros(8, device=dev)
+        slots = 0
         for start in range(0, n, bs):
+            idx = perms[:, start:start + bs]  # (K, b): model k's minibatch is row k
+            obs = torch.as_tensor(data.obs[idx], device=dev)
+            act = torch.as_tensor(data.act[idx], device=dev)
+            y_all = torch.as_tensor(data.y[idx], device=dev)
+            y_true = torch.as_tensor(data.y_true[idx], device=dev)  # NaN where the truth is unknown
+            idx_t = torch.as_tensor(idx, device=dev)
+            with self._autocast():
+                own_all = self._forward_each(obs, act).sum(-1).float()  # (K, b, 2) segment returns
+            own_p_all = torch.softmax(own_all.detach(), dim=-1)[..., 1]
+            self._cache[torch.as_tensor(rows, device=dev), idx_t] = own_p_all
+            self._seen[rows, idx] = True
+            total_loss = own_all.new_zeros(())
             for k in range(k_models):
-                idx = perms[k][start:start + bs]
-                obs = torch.as_tensor(data.obs[idx], device=self.device)
-                act = torch.as_tensor(data.act[idx], device=self.device)
-                y = torch.as_tensor(data.y[idx], device=self.device)
+                own, y = own_all[k], y_all[k]
                 needed = self.selector.inputs_for(k, k_models) - {k}
-                with self._autocast():
-                    own = segment_returns(self.ensemble.members[k], obs, act).float()
-                own_p = prob_second_preferred(own.detach())
-                self._cache[k, idx] = own_p.cpu().numpy()
-                # Row i: model i's P[sigma_1 > sigma_0] on this minibatch. Models the selector does
-                # not look at keep model k's values as a placeholder (never read).
-                probs = own_p.unsqueeze(0).repeat(k_models, 1)
+                # Row i: model i's P[sigma_1 > sigma_0] on model k's minibatch. Models the selector
+                # does not look at keep model k's values as a placeholder (never read).
+                probs = own_p_all[k].unsqueeze(0).repeat(k_models, 1)
                 for i in needed:
-                    cached = self._cache[i, idx]
-                    if self.selection.peer_losses == "cached" and not np.isnan(cached).any():
-                        probs[i] = torch.as_tensor(cached, device=self.device)
+                    if self.selection.peer_losses == "cached" and self._seen[i, idx[k]].all():
+                        probs[i] = self._cache[i, idx_t[k]]
                     else:
                         with torch.no_grad(), self._autocast():
                             probs[i] = prob_second_preferred(
-                                segment_returns(self.ensemble.members[i], obs, act).float())
+                                segment_returns(self.ensemble.members[i], obs[k], act[k]).float())
                 losses = binary_preference_loss(probs, y)
-                fold = torch.as_tensor(idx % k_models, device=self.device)
-                sel = self.selector.select(losses, probs, y, epoch, fold)
+                sel = self.selector.select(losses, probs, y, epoch, idx_t[k] % k_models)
                 mask, target = sel.mask[k], sel.target[k]
-                loss_k = preference_loss(own, target)
-                loss = (loss_k * mask).sum() / mask.sum().clamp(min=1)
-                self.opts[k].zero_grad(set_to_none=True)
-                loss.backward()
-                self.opts[k].step()
+                loss_k = (preference_loss(own, target) * mask).sum() / mask.sum().clamp(min=1)
+                total_loss = total_loss + loss_k
 
-                loss_sum += loss.item() * len(idx)
+                own_d = own.detach()
+                pred = (own_d[:, 1] > own_d[:, 0]).float()
                 decided = y != 0.5
-                pred = (own.detach()[:, 1] > own.detach()[:, 0]).float()
-                correct += int((pred == y)[decided].sum())
-                total += int(decided.sum())
                 sel_decided = mask & (target != 0.5)
-                sel_correct += int((pred == target)[sel_decided].sum())
-                sel_total += int(sel_decided.sum())
-                kept += int(mask.sum())
-                slots += len(idx)
-                yt = data.y_true[idx]
-                has = ~np.isnan(yt)
-                if has.any():
-                    m_np = mask.cpu().numpy() & has
-                    clean += int((target.cpu().numpy()[m_np] == yt[m_np]).sum())
-                    known += int(m_np.sum())
+                known = mask & ~torch.isnan(y_true[k])
+                sums += torch.stack([
+                    loss_k.detach() * len(y), ((pred == y) & decided).sum(), decided.sum(),
+                    ((pred == target) & sel_decided).sum(), sel_decided.sum(), mask.sum(),
+                    ((target == y_true[k]) & known).sum(), known.sum()]).float()
+                slots += len(y)
+            self.opt.zero_grad(set_to_none=True)
+            total_loss.backward()
+            self.opt.step()
+        loss, correct, total, sel_correct, sel_total, kept, clean, known = sums.tolist()
         return {
             "acc": correct / max(total, 1),
             "acc_selected": sel_correct / max(sel_total, 1),  # against the targets trained on
-            "loss": loss_sum / (n * k_models),
+            "loss": loss / (n * k_models),
             "selected_frac": kept / max(slots, 1),
             "clean_ratio": clean / known if known else float("nan"),
         }
@@ -220,16 +240,38 @@ class RewardTrainer:
         return float(((p > 0.5).astype(np.float32) == y)[decided].mean())
 
     def state_dict(self) -> dict:
-        return {"opts": [o.state_dict() for o in self.opts], "rng": self.rng.bit_generator.state,
-                "epochs_done": self.epochs_done, "cache": self._cache.copy(), "rounds": self.rounds,
+        cache = self._cache.cpu().numpy().copy()
+        cache[~self._seen] = np.nan
+        return {"opt": self.opt.state_dict(), "rng": self.rng.bit_generator.state,
+                "epochs_done": self.epochs_done, "cache": cache, "rounds": self.rounds,
                 "selector": self.selector.state_dict()}
 
     def load_state_dict(self, s: dict) -> None:
-        for o, so in zip(self.opts, s["opts"], strict=True):
-            o.load_state_dict(so)
+        # Checkpoints from before the batched ensemble hold one Adam state per model.
+        self.opt.load_state_dict(s["opt"] if "opt" in s else merge_member_adam_states(s["opts"]))
         self.rng.bit_generator.state = s["rng"]
         self.epochs_done = s["epochs_done"]
-        self._cache = s["cache"].copy()
+        cache = np.asarray(s["cache"], np.float32)
+        self._seen = ~np.isnan(cache)
+        self._cache = torch.as_tensor(cache, device=self.device).clone()
         sel = s["selector"]
         self.rounds = s.get("rounds", sel.get("rounds", 0))  # older checkpoints kept it in the selector
         self.selector.load_state_dict(sel)
+
+
+def merge_member_adam_states(states: list[dict]) -> dict:
+    """K per-model Adam states (RewardModel parameter order: net.0.weight, net.0.bias, ...) as the
+    one Adam state of the batched ensemble (layers.j.weight stacked transposed, biases (K, 1, out))."""
+    n_params = len(states[0]["param_groups"][0]["params"])
+    merged: dict[int, dict] = {}
+    for p in range(n_params):
+        per = [st["state"][p] for st in states if p in st["state"]]
+        if len(per) != len(states):
+            continue  # never stepped: Adam starts it fresh
+        weight = p % 2 == 0
+        stack = (lambda xs: torch.stack([x.T for x in xs])) if weight else (lambda xs: torch.stack(xs).unsqueeze(1))
+        step = torch.as_tensor(per[0]["step"], dtype=torch.float32).clone()  # one per parameter
+        merged[p] = {"step": step, "exp_avg": stack([x["exp_avg"] for x in per]),
+                     "exp_avg_sq": stack([x["exp_avg_sq"] for x in per])}
+    group = dict(states[0]["param_groups"][0])
+    return {"state": merged, "param_groups": [group]}

@@ -29,34 +29,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from trend_core.config import SACConfig
-from trend_core.reward import mlp
-
-
-class EnsembleLinear(nn.Module):
-    """E independent linear layers applied with one batched matmul: (E, B, in) -> (E, B, out)."""
-
-    def __init__(self, e: int, inp: int, out: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.empty(e, inp, out))
-        self.bias = nn.Parameter(torch.empty(e, 1, out))
-        bound = 1.0 / math.sqrt(inp)  # same init as nn.Linear, per member
-        nn.init.uniform_(self.weight, -bound, bound)
-        nn.init.uniform_(self.bias, -bound, bound)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.baddbmm(self.bias, x, self.weight)
-
-
-class EnsembleLayerNorm(nn.Module):
-    """LayerNorm over the features with a separate affine transform per ensemble member."""
-
-    def __init__(self, e: int, dim: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(e, 1, dim))
-        self.bias = nn.Parameter(torch.zeros(e, 1, dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)
+from trend_core.kernels import adam
+from trend_core.nets import EnsembleLayerNorm, EnsembleLinear, mlp
 
 
 class TwinCritic(nn.Module):
@@ -95,7 +69,11 @@ class Actor(nn.Module):
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(action, log_prob, deterministic action) with the tanh change-of-variables correction."""
-        mu, log_std = self(obs)
+        return self.sample_from(*self(obs))
+
+    @staticmethod
+    def sample_from(mu: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`sample` from the network's outputs (so one forward pass can serve several terms)."""
         std = log_std.exp()
         u = mu + std * torch.randn_like(mu)
         a = torch.tanh(u)
@@ -107,19 +85,19 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
-def bc_loss(actor: Actor, obs: torch.Tensor, act: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
-    """Eq. 6: E ||pi(s) - a||^2 with pi(s) the deterministic (mean) action; summed over action dims.
-    ``weight`` (0/1 per demo row, the Q-filter) zeroes rows; the mean stays over the whole demo batch,
-    so the term fades as the policy overtakes the demo (Nair et al. 2018)."""
-    per_row = ((actor.mean_action(obs) - act) ** 2).sum(-1)
+def bc_loss(mean_action: torch.Tensor, act: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 6: E ||pi(s) - a||^2 with pi(s) the deterministic (mean) action on the demo states;
+    summed over action dims. ``weight`` (0/1 per demo row, the Q-filter) zeroes rows; the mean stays
+    over the whole demo batch, so the term fades as the policy overtakes the demo (Nair et al. 2018)."""
+    per_row = ((mean_action - act) ** 2).sum(-1)
     return (per_row if weight is None else per_row * weight).mean()
 
 
-def q_filter(critic: TwinCritic, actor: Actor, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+def q_filter(critic: TwinCritic, obs: torch.Tensor, act: torch.Tensor, mean_action: torch.Tensor) -> torch.Tensor:
     """1.0 where the critic rates the demo action above the policy's own mean action, else 0.0."""
     with torch.no_grad():
         q_demo = critic(obs, act).min(0).values
-        q_pi = critic(obs, actor.mean_action(obs)).min(0).values
+        q_pi = critic(obs, mean_action.detach()).min(0).values
         return (q_demo > q_pi).float()
 
 
@@ -147,11 +125,9 @@ class SAC:
         self.critic_target.requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(cfg.init_temperature), device=device, requires_grad=True)
         self.target_entropy = -float(act_dim)
-        # foreach: a few multi-tensor kernels per step instead of ~10 ops per parameter, and the
-        # same bits as the per-parameter loop (fused Adam is faster still but rounds differently).
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, foreach=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, foreach=True)
+        self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
+        self.critic_opt = adam(self.critic.parameters(), cfg.critic_lr)
+        self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr)
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         self.updates = 0
@@ -205,16 +181,21 @@ class SAC:
             # frozen, backward skips their gradients (a third of the actor phase's matmuls), which
             # the next critic step would discard anyway.
             self.critic.requires_grad_(False)
+            n_sac = len(actor_obs)
+            use_bc = bc_obs is not None and lambda_bc > 0 and len(bc_obs) > 0
             with self._autocast():
-                a, logp, mean_a = self.actor.sample(actor_obs)
+                # One actor pass over the SAC rows and the demo rows: both terms read the same weights.
+                mu, log_std = self.actor(torch.cat([actor_obs, bc_obs]) if use_bc else actor_obs)
+                a, logp, mean_a = Actor.sample_from(mu[:n_sac], log_std[:n_sac])
                 logp = logp.float()
                 q_pi = self.critic(actor_obs, a).float().min(0).values
                 actor_loss = (self.alpha.detach() * logp - q_pi).mean()
                 q_scale = q_pi.detach().abs().mean().clamp(min=1e-3) if q_normalize else None
                 total = actor_loss if q_scale is None else actor_loss / q_scale
-                if bc_obs is not None and lambda_bc > 0 and len(bc_obs) > 0:
-                    keep = q_filter(self.critic, self.actor, bc_obs, bc_act) if filter_bc else None
-                    l_bc = bc_loss(self.actor, bc_obs, bc_act, keep).float()
+                if use_bc:
+                    bc_mean = torch.tanh(mu[n_sac:])
+                    keep = q_filter(self.critic, bc_obs, bc_act, bc_mean) if filter_bc else None
+                    l_bc = bc_loss(bc_mean, bc_act, keep).float()
                     total = total + lambda_bc * l_bc
                     info["bc_loss"] = l_bc.detach()
                     if keep is not None:
@@ -247,11 +228,11 @@ class SAC:
                     generator: torch.Generator | None = None, progress=None) -> list[float]:
         """Behaviour-cloning pretraining of the actor's mean action on the demos (replaces PEBBLE's
         unsupervised phase)."""
-        opt = torch.optim.Adam(self.actor.parameters(), lr=lr)
+        opt = adam(self.actor.parameters(), lr)
         losses = []
         for _ in range(steps):
             i = torch.randint(0, len(obs), (min(batch, len(obs)),), generator=generator, device=obs.device)
-            loss = bc_loss(self.actor, obs[i], act[i])
+            loss = bc_loss(self.actor.mean_action(obs[i]), act[i])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -295,27 +276,25 @@ class NumpyPolicy:
         self.rng = np.random.default_rng(seed)
 
     def _forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x = np.asarray(obs, np.float32)
-        if x.ndim == 1:
-            out = self._forward_one(x)
-        else:
-            for w, b in self.layers[:-1]:
-                x = np.maximum(x @ w + b, 0.0)
-            w, b = self.layers[-1]
-            out = x @ w + b
+        out = self._forward_rows(np.asarray(obs, np.float32))
         half = out.shape[-1] // 2
         mu, log_std = out[..., :half], out[..., half:]  # slicing: np.split costs ~5 us a call
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (np.tanh(log_std) + 1)
         return mu, log_std
 
-    def _forward_one(self, x: np.ndarray) -> np.ndarray:
-        """One observation, into preallocated buffers: no allocation per layer (the actor's hot path)."""
+    def _forward_rows(self, x: np.ndarray) -> np.ndarray:
+        """One observation (obs_dim,) or a few (k, obs_dim), into buffers kept per row count: no
+        allocation per layer (the actor's hot path; a batch is one row per env it steps)."""
         if not hasattr(self, "_bufs"):
-            self._bufs = [np.empty(w.shape[1], np.float32) for w, _ in self.layers]
-        for (w, b), buf in zip(self.layers, self._bufs, strict=True):
+            self._bufs: dict[tuple[int, ...], list[np.ndarray]] = {}
+        lead = x.shape[:-1]
+        bufs = self._bufs.get(lead)
+        if bufs is None:
+            bufs = self._bufs[lead] = [np.empty((*lead, w.shape[1]), np.float32) for w, _ in self.layers]
+        for (w, b), buf in zip(self.layers, bufs, strict=True):
             np.dot(x, w, out=buf)
             buf += b
-            if buf is not self._bufs[-1]:
+            if buf is not bufs[-1]:
                 np.maximum(buf, 0.0, out=buf)
             x = buf
         return x.copy()
