@@ -43,62 +43,76 @@ class Segment:
 
 
 class SegmentRecorder:
-    """Cuts an episode into segments of H steps while the actor steps the env."""
+    """Cuts an episode into segments of H steps while the actor steps the env.
+
+    Steps are written into arrays preallocated for one segment (and physics straight from the
+    simulator's state into them), so a step costs a few row copies and ``emit`` one copy per array:
+    the actor's per-step bookkeeping is what stands between it and the bare simulator's speed."""
 
     def __init__(self, seg_len: int, record_physics: bool = True):
         self.seg_len = seg_len
         self.record_physics = record_physics
-        self._reset_buffers()
+        self.n = 0
+        self.t0 = 0
+        self._bufs: dict[str, np.ndarray] | None = None
+        self._phys: dict[str, np.ndarray] | None = None
+        self.placement = None
 
-    def _reset_buffers(self) -> None:
-        self.obs: list[np.ndarray] = []
-        self.actions: list[np.ndarray] = []
-        self.rewards: list[float] = []
-        self.successes: list[bool] = []
-        self.physics: list = []
+    def _allocate(self, obs: np.ndarray, env) -> None:
+        h = self.seg_len
+        self._bufs = {"obs": np.empty((h + 1, len(obs)), np.float32), "actions": None,
+                      "rewards": np.empty(h, np.float32), "successes": np.empty(h, bool)}
+        if self.record_physics and env is not None:
+            d = env.data
+            self._phys = {k: np.empty((h + 1, *np.shape(getattr(d, k))), np.float64)
+                          for k in ("qpos", "qvel", "mocap_pos", "mocap_quat")}
+
+    def _capture(self, env, row: int) -> None:
+        d = env.data
+        for k, buf in self._phys.items():
+            buf[row] = getattr(d, k)
 
     def start(self, obs: np.ndarray, env=None, t0: int = 0) -> None:
-        self._reset_buffers()
+        if self._bufs is None:
+            self._allocate(obs, env)
+        self.n = 0
         self.t0 = t0
-        self.obs.append(obs)
-        if self.record_physics and env is not None:
-            self.physics.append(env.capture())
+        self._bufs["obs"][0] = obs
+        self._with_physics = self.record_physics and env is not None and self._phys is not None
+        if self._with_physics:
+            self._capture(env, 0)
             self.placement = env.placement()
 
     def record(self, action: np.ndarray, next_obs: np.ndarray, reward: float, success: bool,
                env=None) -> None:
-        self.actions.append(np.asarray(action, np.float32))
-        self.rewards.append(reward)
-        self.successes.append(success)
-        self.obs.append(next_obs)
-        if self.record_physics and env is not None:
-            self.physics.append(env.capture())
+        b, t = self._bufs, self.n
+        if b["actions"] is None:
+            b["actions"] = np.empty((self.seg_len, np.shape(action)[-1]), np.float32)
+        b["actions"][t] = action
+        b["rewards"][t] = reward
+        b["successes"][t] = success
+        b["obs"][t + 1] = next_obs
+        if self._with_physics and env is not None:
+            self._capture(env, t + 1)
+        self.n = t + 1
 
     @property
     def full(self) -> bool:
-        return len(self.actions) >= self.seg_len
+        return self.n >= self.seg_len
 
     def __len__(self) -> int:
-        return len(self.actions)
+        return self.n
 
     def emit(self, actor: str, episode: int, policy_version: int) -> Segment:
+        n, b = self.n, self._bufs
         phys = None
-        if self.physics:
-            phys = SegmentPhysics(
-                qpos=np.stack([p.qpos for p in self.physics]),
-                qvel=np.stack([p.qvel for p in self.physics]),
-                mocap_pos=np.stack([p.mocap_pos for p in self.physics]),
-                mocap_quat=np.stack([p.mocap_quat for p in self.physics]),
-                body_pos=self.placement.body_pos,
-                site_pos=self.placement.site_pos,
-            )
-        n = len(self.actions)
-        seg = Segment(
-            obs=np.stack(self.obs).astype(np.float32),
-            actions=np.stack(self.actions).astype(np.float32),
-            rewards=np.asarray(self.rewards, np.float32),
-            successes=np.asarray(self.successes, bool),
-            terminals=np.zeros(n, bool),
+        if self._with_physics:
+            p = self._phys
+            phys = SegmentPhysics(qpos=p["qpos"][: n + 1].copy(), qvel=p["qvel"][: n + 1].copy(),
+                                  mocap_pos=p["mocap_pos"][: n + 1].copy(), mocap_quat=p["mocap_quat"][: n + 1].copy(),
+                                  body_pos=self.placement.body_pos, site_pos=self.placement.site_pos)
+        return Segment(
+            obs=b["obs"][: n + 1].copy(), actions=b["actions"][:n].copy(), rewards=b["rewards"][:n].copy(),
+            successes=b["successes"][:n].copy(), terminals=np.zeros(n, bool),
             actor=actor, episode=episode, t0=self.t0, policy_version=policy_version, physics=phys,
         )
-        return seg
