@@ -3,6 +3,7 @@
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from services.cli import main
@@ -62,6 +63,9 @@ checkpoint_every = 200
     assert all(0 <= r["clean_ratio"] <= 1 and 0 <= r["clean_ratio_last_epoch"] <= 1 for r in rounds)
     assert folder.latest_checkpoint() is not None
     assert (run / "eval.csv").read_text().startswith("env_steps,success_rate,mean_return")
+    # Before the first round there is no learned reward to score an evaluation with; after it there is.
+    evals = folder.read_metrics("eval")
+    assert "mean_r_hat_return" not in evals[0] and np.isfinite(evals[-1]["mean_r_hat_return"])
     assert json.loads((run / "config.json").read_text())["query"]["interval_steps"] == 200
 
 

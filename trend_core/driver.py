@@ -124,7 +124,9 @@ class Trainer:
         return {"episode_return": ep_ret, "episode_success": float(ep_succ), "action_sum": act_sum}
 
     def evaluate(self) -> dict[str, float]:
-        res = summary(evaluate(self.learner, self.eval_env, self.cfg.train.eval_episodes, self.clip))
+        learned = self.learner.reward_rounds > 0 and not self.cfg.train.oracle_reward
+        res = summary(evaluate(self.learner, self.eval_env, self.cfg.train.eval_episodes, self.clip,
+                               reward_hat=learned))
         self.run.log("eval", env_steps=self.learner.env_steps, **res)
         if self.clip is not None:
             self.run.video("eval/video", self.clip.take(), self.learner.env_steps, self.cfg.train.eval_video_fps)

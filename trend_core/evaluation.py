@@ -30,25 +30,37 @@ def eval_seed(cfg: TrendConfig) -> int:
 
 
 def evaluate(learner: TrendLearner, env: MetaWorldEnv, episodes: int,
-             on_step: Callable[[int, float, bool], None] | None = None) -> dict[str, float]:
+             on_step: Callable[[int, float, bool], None] | None = None, reward_hat: bool = False) -> dict[str, float]:
     """Deterministic policy; success of an episode = max of info['success'] over its steps.
     ``on_step(episode, return so far, success so far)`` is called after reset and after every step
-    (the video recorders render the env's state there)."""
-    succ, rets = [], []
+    (the video recorders render the env's state there). ``reward_hat``: also the episodes' return
+    under the learned reward (``mean_r_hat_return``): where it rises while the true return and the
+    success fall, the policy is exploiting r_hat rather than failing to follow it."""
+    succ, rets, hat = [], [], []
     for ep in range(episodes):
         obs, done, ok, ret = env.reset(), False, False, 0.0
+        seen: list[tuple[np.ndarray, np.ndarray]] = []
         if on_step is not None:
             on_step(ep, ret, ok)
         while not done:
-            obs, r, s, done = env.step(learner.act(obs, deterministic=True))
+            action = learner.act(obs, deterministic=True)
+            if reward_hat:
+                seen.append((obs, action))
+            obs, r, s, done = env.step(action)
             ok |= s
             ret += r
             if on_step is not None:
                 on_step(ep, ret, ok)
         succ.append(float(ok))
         rets.append(ret)
-    return {"success_rate": float(np.mean(succ)), "mean_return": float(np.mean(rets)),
-            "successes": [bool(x) for x in succ], "returns": [float(r) for r in rets]}
+        if reward_hat:
+            o, a = (np.stack(x).astype(np.float32) for x in zip(*seen, strict=True))
+            hat.append(float(learner.reward_of(o, a).sum()))
+    out = {"success_rate": float(np.mean(succ)), "mean_return": float(np.mean(rets)),
+           "successes": [bool(x) for x in succ], "returns": [float(r) for r in rets]}
+    if reward_hat:
+        out["mean_r_hat_return"] = float(np.mean(hat))
+    return out
 
 
 def summary(res: dict) -> dict[str, float]:

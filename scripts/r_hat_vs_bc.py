@@ -1,0 +1,67 @@
+"""Is a run's policy exploiting r_hat, or failing to follow it? For each checkpoint given, roll out
+the policy and the frozen BC policy (bc.prior_weight runs keep it) deterministically and print both
+returns under the true reward and under the checkpoint's r_hat, with their success.
+
+    policy's r_hat return above the BC policy's, true return / success below: r_hat is exploited
+    policy's r_hat return below the BC policy's: SAC is not (yet) maximising r_hat
+
+    .venv/bin/python scripts/r_hat_vs_bc.py RUN_DIR 60000 90000 [--episodes 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from trend_core.config import TrendConfig  # noqa: E402
+from trend_core.envs import make_env, task_spec  # noqa: E402
+from trend_core.learner import TrendLearner  # noqa: E402
+from trend_core.runfolder import RunFolder, config_sections  # noqa: E402
+
+
+def rollouts(lrn: TrendLearner, actor, env, episodes: int) -> dict[str, float]:
+    rows = []
+    for _ in range(episodes):
+        obs, done, obs_l, act_l, ret, ok = env.reset(), False, [], [], 0.0, False
+        while not done:
+            with torch.no_grad():
+                a = actor.mean_action(torch.as_tensor(obs).unsqueeze(0)).squeeze(0).numpy()
+            obs_l.append(obs)
+            act_l.append(a)
+            obs, r, s, done = env.step(a)
+            ret, ok = ret + r, ok or s
+        rows.append((ret, float(ok), float(lrn.reward_of(np.array(obs_l), np.array(act_l)).sum())))
+    true, success, hat = np.array(rows).mean(0)
+    return {"true_return": float(true), "success": float(success), "r_hat_return": float(hat)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dir")
+    p.add_argument("steps", type=int, nargs="+", help="checkpoints by env step")
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--seed", type=int, default=1234, help="env seed of the rollouts (both policies alike)")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    run = Path(args.run_dir)
+    for step in args.steps:
+        ck = RunFolder.load_checkpoint(run / "checkpoints" / f"ckpt_{step:09d}.pt")
+        cfg = TrendConfig.model_validate(config_sections(ck["config"], TrendConfig))
+        spec = task_spec(cfg.env.task)
+        lrn = TrendLearner(cfg, spec.obs_dim, spec.act_dim, None, torch.device("cpu"))
+        lrn.load_state_dict(ck["learner"])
+        out = {"env_steps": step, "policy": rollouts(lrn, lrn.sac.actor, make_env(cfg.env, args.seed), args.episodes)}
+        if lrn.sac.prior is not None:
+            out["bc_policy"] = rollouts(lrn, lrn.sac.prior, make_env(cfg.env, args.seed), args.episodes)
+        print(json.dumps(out), flush=True)
+
+
+if __name__ == "__main__":
+    main()
