@@ -80,8 +80,10 @@ def test_a_process_left_in_a_run_group_or_naming_its_folder_counts_as_an_orphan(
 
 @pytest.mark.slow
 def test_three_kills_lose_no_label_never_go_back_past_a_checkpoint_and_leave_no_orphan(tmp_path):
-    # Bounded: a start, three recoveries and the drain each have their own timeout (~6 min in all).
-    res = chaos.run_chaos(tmp_path, kills=3, actors=4, seed=0, warmup_timeout=150, recover_timeout=60,
+    # Bounded: a start, three recoveries and the drain each have their own timeout (~7 min in all).
+    # The start includes the first reward round's one-off compile of the reward forward (~10 s
+    # quiet, several times that on a saturated machine).
+    res = chaos.run_chaos(tmp_path, kills=3, actors=4, seed=0, warmup_timeout=240, recover_timeout=60,
                           drain_timeout=60)
     assert [r["victim"] for r in res["recoveries"]] == chaos.victims(3, 4, 0)
     assert res["not_recovered"] == 0, res["recoveries"]

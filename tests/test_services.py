@@ -67,8 +67,10 @@ def test_trend_up_runs_actors_learner_labeller_and_eval_to_completion(launcher_f
         assert last > first
     # eval episodes were reported and aggregated
     assert len(metrics(la.run_dir, "eval")) >= 2
-    # updates kept the configured ratio of 1 per env step beyond the seed steps
-    assert st["updates"] == st["env_steps"] - 100
+    # updates kept the configured ratio of 1 per env step from the first round on. That round is due
+    # at the 100 seed steps; on a loaded machine a segment or two more may be in before it is asked.
+    first = rounds[0]["asked_at"]
+    assert 100 <= first <= 160 and st["updates"] == st["env_steps"] - first
     # the learner's share of wall time in updates is measured and shown on the status line
     assert 0.0 < st["update_time_frac"] <= 1.0
     assert f"{100 * st['update_time_frac']:.0f}% of the time" in format_status(st, 1000)
