@@ -49,8 +49,8 @@ def binary_preference_loss(p_second: torch.Tensor, y: torch.Tensor, eps: float =
 
 
 def prob_second_preferred(returns: torch.Tensor) -> torch.Tensor:
-    """P_psi[sigma_1 > sigma_0] from segment returns (N, 2)."""
-    return torch.softmax(returns, dim=-1)[:, 1]
+    """P_psi[sigma_1 > sigma_0] from segment returns (..., 2): one pair, a batch, or one batch per member."""
+    return torch.softmax(returns, dim=-1)[..., 1]
 
 
 class RewardEnsemble(nn.Module):
@@ -117,7 +117,7 @@ class RewardEnsemble(nn.Module):
     @torch.no_grad()
     def preference_probs(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """P[sigma_1 > sigma_0] per member: (K, N). obs: (N, 2, H, obs_dim)."""
-        return torch.softmax(self(obs, act).sum(-1), dim=-1)[..., 1]
+        return prob_second_preferred(self(obs, act).sum(-1))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         _stack_member_weights(state_dict, prefix, self.k, len(self.layers))

@@ -186,7 +186,7 @@ class RewardTrainer:
             idx_t = torch.as_tensor(idx, device=dev)
             with self._autocast():
                 own_all = self._forward_each(obs, act).sum(-1).float()  # (K, b, 2) segment returns
-            own_p_all = torch.softmax(own_all.detach(), dim=-1)[..., 1]
+            own_p_all = prob_second_preferred(own_all.detach())
             self._cache[torch.as_tensor(rows, device=dev), idx_t] = own_p_all
             self._seen[rows, idx] = True
             total_loss = own_all.new_zeros(())
