@@ -5,7 +5,14 @@ import pytest
 import torch
 
 from trend_core.config import TeacherConfig
-from trend_core.queries import SegmentPool, disagreement_scores, sample_queries, select_top, uniform_pairs
+from trend_core.queries import (
+    SegmentPool,
+    disagreement_scores,
+    pair_disagreement,
+    sample_queries,
+    select_top,
+    uniform_pairs,
+)
 from trend_core.reward import RewardEnsemble
 from trend_core.segments import Segment
 from trend_core.teacher import NO_PREFERENCE, ScriptedTeacher
@@ -40,6 +47,23 @@ def test_disagreement_sampling_keeps_the_highest_std_candidates():
     # and the std is the ensemble's std of P[sigma_1 > sigma_0]
     p = ens.preference_probs(torch.as_tensor(np.stack([o0, o1], 1)), torch.as_tensor(np.stack([a0, a1], 1)))
     np.testing.assert_allclose(scores, p.std(0, unbiased=False).numpy(), rtol=1e-5)
+
+
+def test_pair_disagreement_scores_each_segment_once_with_the_same_result():
+    rng = np.random.default_rng(3)
+    pool = SegmentPool(max_episodes=100)
+    for e in range(30):
+        pool.add(_segment(rng, e))
+    ens = RewardEnsemble(3, 2, k=3, hidden=16, layers=2, seed=2)
+    cpu = torch.device("cpu")
+    pairs = uniform_pairs(pool.ids(), 400, np.random.default_rng(5))  # many repeats of 30 segments
+    o0, a0 = pool.stack(pairs[:, 0])
+    o1, a1 = pool.stack(pairs[:, 1])
+    ref = disagreement_scores(ens, np.stack([o0, o1], 1), np.stack([a0, a1], 1), cpu)
+    got = pair_disagreement(ens, pool, pairs, cpu, chunk=7)  # chunks smaller than the segments
+    assert got.shape == (400,)
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-7)
+    assert got.std() > 0  # the scores tell the pairs apart
 
 
 def test_uniform_pairs_never_pair_a_segment_with_itself():

@@ -7,7 +7,7 @@ from collections import OrderedDict
 import numpy as np
 import torch
 
-from trend_core.reward import RewardEnsemble
+from trend_core.reward import RewardEnsemble, prob_second_preferred
 from trend_core.segments import Segment
 
 
@@ -78,6 +78,22 @@ def disagreement_scores(ensemble: RewardEnsemble, obs: np.ndarray, act: np.ndarr
     return np.concatenate(out) if out else np.zeros(0)
 
 
+@torch.no_grad()
+def pair_disagreement(ensemble: RewardEnsemble, pool: SegmentPool, pairs: np.ndarray,
+                      device: torch.device, chunk: int = 1024) -> np.ndarray:
+    """``disagreement_scores`` of (n, 2) pool-id pairs, with each distinct segment's returns computed
+    once: candidates are drawn with replacement from at most the pool's ~1,000 segments, so ten
+    candidates a query would otherwise run the ensemble on each segment many times over."""
+    uniq, inv = np.unique(pairs, return_inverse=True)
+    obs, act = pool.stack(uniq)
+    returns = torch.cat([ensemble(torch.as_tensor(obs[s:s + chunk], device=device),
+                                  torch.as_tensor(act[s:s + chunk], device=device)).sum(-1)
+                         for s in range(0, len(uniq), chunk)], dim=1)  # (K, n_unique)
+    idx = torch.as_tensor(inv.reshape(pairs.shape), device=device)
+    p = prob_second_preferred(returns[:, idx])  # (K, n)
+    return p.std(0, unbiased=False).cpu().numpy()
+
+
 def select_top(scores: np.ndarray, n: int) -> np.ndarray:
     """Indices of the n highest scores, highest first."""
     return np.argsort(-scores, kind="stable")[:n]
@@ -90,7 +106,4 @@ def sample_queries(pool: SegmentPool, n: int, rng: np.random.Generator, ensemble
     if ensemble is None or len(ensemble) < 2:
         return uniform_pairs(ids, n, rng)
     cand = uniform_pairs(ids, n * multiplier, rng)
-    obs0, act0 = pool.stack(cand[:, 0])
-    obs1, act1 = pool.stack(cand[:, 1])
-    scores = disagreement_scores(ensemble, np.stack([obs0, obs1], 1), np.stack([act0, act1], 1), device)
-    return cand[select_top(scores, n)]
+    return cand[select_top(pair_disagreement(ensemble, pool, cand, device), n)]
