@@ -5,7 +5,11 @@ returns under the true reward and under the checkpoint's r_hat, with their succe
     policy's r_hat return above the BC policy's, true return / success below: r_hat is exploited
     policy's r_hat return below the BC policy's: SAC is not (yet) maximising r_hat
 
-    .venv/bin/python scripts/r_hat_vs_bc.py RUN_DIR 60000 90000 [--episodes 8]
+    .venv/bin/python scripts/r_hat_vs_bc.py RUN_DIR 60000 90000 [--episodes 8] [--per-episode]
+
+--per-episode adds each episode's object position (obs[4:7]), final hand position (obs[:3]) and the
+ensemble members' mean spread of r_hat: where a policy goes when it fails, and whether the members
+agree that it is good there.
 """
 
 from __future__ import annotations
@@ -26,8 +30,8 @@ from trend_core.learner import TrendLearner  # noqa: E402
 from trend_core.runfolder import RunFolder, config_sections  # noqa: E402
 
 
-def rollouts(lrn: TrendLearner, actor, env, episodes: int) -> dict[str, float]:
-    rows = []
+def rollouts(lrn: TrendLearner, actor, env, episodes: int, per_episode: bool = False) -> dict:
+    rows, detail = [], []
     for _ in range(episodes):
         obs, done, obs_l, act_l, ret, ok = env.reset(), False, [], [], 0.0, False
         while not done:
@@ -37,9 +41,18 @@ def rollouts(lrn: TrendLearner, actor, env, episodes: int) -> dict[str, float]:
             act_l.append(a)
             obs, r, s, done = env.step(a)
             ret, ok = ret + r, ok or s
-        rows.append((ret, float(ok), float(lrn.reward_of(np.array(obs_l), np.array(act_l)).sum())))
+        o, a = torch.as_tensor(np.array(obs_l)), torch.as_tensor(np.array(act_l))
+        with torch.no_grad():
+            each = lrn.ensemble(o, a).numpy()  # (K, T) per-member rewards
+        rows.append((ret, float(ok), float(each.mean(0).sum())))
+        if per_episode:
+            detail.append({"object": np.round(obs_l[0][4:7], 3).tolist(), "hand_end": np.round(obs[:3], 3).tolist(),
+                           "success": bool(ok), "true_return": round(ret, 1),
+                           "r_hat_return": round(float(each.mean(0).sum()), 1),
+                           "member_spread": round(float(each.std(0).mean()), 4)})
     true, success, hat = np.array(rows).mean(0)
-    return {"true_return": float(true), "success": float(success), "r_hat_return": float(hat)}
+    out = {"true_return": float(true), "success": float(success), "r_hat_return": float(hat)}
+    return {**out, "episodes": detail} if per_episode else out
 
 
 def main() -> None:
@@ -48,6 +61,7 @@ def main() -> None:
     p.add_argument("steps", type=int, nargs="+", help="checkpoints by env step")
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--seed", type=int, default=1234, help="env seed of the rollouts (both policies alike)")
+    p.add_argument("--per-episode", action="store_true", help="each episode's positions, returns and spread")
     args = p.parse_args()
     torch.set_num_threads(1)
     run = Path(args.run_dir)
@@ -57,9 +71,11 @@ def main() -> None:
         spec = task_spec(cfg.env.task)
         lrn = TrendLearner(cfg, spec.obs_dim, spec.act_dim, None, torch.device("cpu"))
         lrn.load_state_dict(ck["learner"])
-        out = {"env_steps": step, "policy": rollouts(lrn, lrn.sac.actor, make_env(cfg.env, args.seed), args.episodes)}
+        out = {"env_steps": step, "policy": rollouts(lrn, lrn.sac.actor, make_env(cfg.env, args.seed), args.episodes,
+                                                    args.per_episode)}
         if lrn.sac.prior is not None:
-            out["bc_policy"] = rollouts(lrn, lrn.sac.prior, make_env(cfg.env, args.seed), args.episodes)
+            out["bc_policy"] = rollouts(lrn, lrn.sac.prior, make_env(cfg.env, args.seed), args.episodes,
+                                         args.per_episode)
         print(json.dumps(out), flush=True)
 
 
