@@ -59,3 +59,35 @@ def test_the_keep_rate_warm_up_restarts_with_fresh_models():
     # Second round, first epoch: fresh models keep every pair again, carried ones are past the ramp.
     assert fresh.train_round(data, epochs=1).selected_frac == 1.0
     assert carried.train_round(data, epochs=1).selected_frac < 0.7
+
+
+def test_reinit_every_n_rounds_starts_fresh_only_on_rounds_one_plus_multiples_of_n():
+    data = _data()
+    cfg = RewardConfig(hidden=16, batch_size=16, epochs=2, reinit_every=3, early_stop_acc=1.0)
+    t = RewardTrainer(RewardEnsemble(OBS, ACT, 3, 16, 2, seed=0), cfg,
+                      SelectionConfig(method="tri", keep_rate_warmup_epochs=2), torch.device("cpu"), seed=0)
+    fresh_rounds, kept = [], []
+    for _ in range(7):
+        before = _weights(t)
+        stats = t.train_round(data, epochs=1)
+        if t.fresh_round():
+            fresh_rounds.append(t.rounds)
+        kept.append(stats.selected_frac)
+        after_first = _weights(t)
+        assert not all(torch.equal(x, y) for x, y in zip(before, after_first, strict=True))
+    assert fresh_rounds == [4, 7]
+    # the keep-rate warm-up restarts on the fresh rounds only: every pair kept there, not on round 3
+    assert kept[3] == 1.0 and kept[6] == 1.0
+    assert kept[2] < 0.7
+
+
+def test_reinit_every_one_is_reinit_each_round():
+    data = _data()
+    a = _trainer(True)
+    cfg = RewardConfig(hidden=16, batch_size=16, epochs=2, reinit_every=1, early_stop_acc=1.0)
+    b = RewardTrainer(RewardEnsemble(OBS, ACT, 3, 16, 2, seed=0), cfg, SelectionConfig(method="tri"),
+                      torch.device("cpu"), seed=0)
+    for t in (a, b):
+        t.train_round(data)
+        t.train_round(data)
+    assert all(torch.equal(x, y) for x, y in zip(_weights(a), _weights(b), strict=True))

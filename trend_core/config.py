@@ -72,6 +72,12 @@ class RewardConfig(_Section):
     # train on all labels so far. Models carried across rounds select the pairs that agree with what
     # they already learned; fresh ones (with selection.keep_rate_warmup_epochs) judge each round anew.
     reinit_each_round: bool = False
+    # Beyond the paper (0: never): carried models, but fresh ones every N-th round (N = 1 is
+    # reinit_each_round). Carried models reject the labels that contradict what they already
+    # believe; where the policy has moved to new states that belief can be wrong and stay wrong
+    # (a screen's carried models rated a far corner like a press while fresh models trained on the
+    # same labels rated it below a miss). A fresh start every N rounds bounds how long it lasts.
+    reinit_every: int = Field(0, ge=0)
 
 
 class RimeConfig(_Section):

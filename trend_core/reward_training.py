@@ -106,8 +106,9 @@ class RewardTrainer:
         epochs = self.cfg.epochs if epochs is None else epochs
         early = self.cfg.early_stop_acc if early_stop_acc is None else early_stop_acc
         self.rounds += 1
-        self.selector.start_round(fresh_models=self.cfg.reinit_each_round)
-        if self.cfg.reinit_each_round:
+        fresh = self.fresh_round()
+        self.selector.start_round(fresh_models=fresh)
+        if fresh:
             self._reinitialise()
         self._set_lr(len(data))
         stats = RoundStats()
@@ -115,7 +116,7 @@ class RewardTrainer:
             # The selector's warm-up counts epochs over the whole run, not per round: only a
             # model that has not yet learned anything should train on every pair (with fresh
             # models each round, that is every round's first epochs).
-            ep = self.train_epoch(data, epoch if self.cfg.reinit_each_round else self.epochs_done)
+            ep = self.train_epoch(data, epoch if fresh else self.epochs_done)
             self.selector.end_epoch()
             self.epochs_done += 1
             stats.epochs = epoch + 1
@@ -128,6 +129,13 @@ class RewardTrainer:
         valid = [c for c in stats.epoch_clean_ratio if c == c]
         stats.clean_ratio = float(np.mean(valid)) if valid else float("nan")
         return stats
+
+    def fresh_round(self) -> bool:
+        """Whether this round (``self.rounds``, counted from 1) starts from fresh models: every round
+        with reward.reinit_each_round, rounds 1 + N, 1 + 2N, ... with reward.reinit_every = N (the
+        first round's models are fresh anyway)."""
+        every = 1 if self.cfg.reinit_each_round else self.cfg.reinit_every
+        return every > 0 and (every == 1 or (self.rounds > 1 and (self.rounds - 1) % every == 0))
 
     def _set_lr(self, labels: int) -> None:
         """reward.lr_warmup_labels: the learning rate ramps linearly with the labels received (RIME
