@@ -10,6 +10,11 @@ returns under the true reward and under the checkpoint's r_hat, with their succe
 --per-episode adds each episode's object position (obs[4:7]), final hand position (obs[:3]) and the
 ensemble members' mean spread of r_hat: where a policy goes when it fails, and whether the members
 agree that it is good there.
+
+--retrain-epochs N also trains fresh reward models (same config, new seed) on all the checkpoint's
+labels at once for N epochs and reports every rollout's r_hat under them too ("r_hat_fresh"): where
+the run's own models and fresh ones disagree on the same labels, the error is in how the run's
+models were trained (e.g. carried models rejecting labels against their belief), not in the labels.
 """
 
 from __future__ import annotations
@@ -27,11 +32,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from trend_core.config import TrendConfig  # noqa: E402
 from trend_core.envs import make_env, task_spec  # noqa: E402
 from trend_core.learner import TrendLearner  # noqa: E402
+from trend_core.reward import RewardEnsemble  # noqa: E402
+from trend_core.reward_training import RewardTrainer  # noqa: E402
 from trend_core.runfolder import RunFolder, config_sections  # noqa: E402
 
 
-def rollouts(lrn: TrendLearner, actor, env, episodes: int, per_episode: bool = False) -> dict:
-    rows, detail = [], []
+def rollouts(lrn: TrendLearner, actor, env, episodes: int, per_episode: bool = False,
+             fresh: RewardEnsemble | None = None) -> dict:
+    rows, detail, fresh_returns = [], [], []
     for _ in range(episodes):
         obs, done, obs_l, act_l, ret, ok = env.reset(), False, [], [], 0.0, False
         while not done:
@@ -44,14 +52,19 @@ def rollouts(lrn: TrendLearner, actor, env, episodes: int, per_episode: bool = F
         o, a = torch.as_tensor(np.array(obs_l)), torch.as_tensor(np.array(act_l))
         with torch.no_grad():
             each = lrn.ensemble(o, a).numpy()  # (K, T) per-member rewards
+            if fresh is not None:
+                fresh_returns.append(float(fresh(o, a).mean(0).sum()))
         rows.append((ret, float(ok), float(each.mean(0).sum())))
         if per_episode:
             detail.append({"object": np.round(obs_l[0][4:7], 3).tolist(), "hand_end": np.round(obs[:3], 3).tolist(),
                            "success": bool(ok), "true_return": round(ret, 1),
                            "r_hat_return": round(float(each.mean(0).sum()), 1),
-                           "member_spread": round(float(each.std(0).mean()), 4)})
+                           "member_spread": round(float(each.std(0).mean()), 4),
+                           **({"r_hat_fresh": round(fresh_returns[-1], 1)} if fresh is not None else {})})
     true, success, hat = np.array(rows).mean(0)
     out = {"true_return": float(true), "success": float(success), "r_hat_return": float(hat)}
+    if fresh is not None:
+        out["r_hat_fresh_return"] = float(np.mean(fresh_returns))
     return {**out, "episodes": detail} if per_episode else out
 
 
@@ -62,6 +75,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--seed", type=int, default=1234, help="env seed of the rollouts (both policies alike)")
     p.add_argument("--per-episode", action="store_true", help="each episode's positions, returns and spread")
+    p.add_argument("--retrain-epochs", type=int, default=0, help="also score under fresh models trained on "
+                   "the checkpoint's labels for this many epochs (0: not)")
     args = p.parse_args()
     torch.set_num_threads(1)
     run = Path(args.run_dir)
@@ -71,11 +86,22 @@ def main() -> None:
         spec = task_spec(cfg.env.task)
         lrn = TrendLearner(cfg, spec.obs_dim, spec.act_dim, None, torch.device("cpu"))
         lrn.load_state_dict(ck["learner"])
-        out = {"env_steps": step, "policy": rollouts(lrn, lrn.sac.actor, make_env(cfg.env, args.seed), args.episodes,
-                                                    args.per_episode)}
+        fresh, extra = None, {}
+        if args.retrain_epochs:
+            rc = cfg.reward
+            fresh = RewardEnsemble(spec.obs_dim, spec.act_dim, rc.ensemble_size, rc.hidden, rc.layers,
+                                   cfg.train.seed + 7919)
+            trainer = RewardTrainer(fresh, rc.model_copy(update={"epochs": args.retrain_epochs}), cfg.selection,
+                                    torch.device("cpu"), cfg.train.seed + 7919)
+            stats = trainer.train_round(lrn.prefs)
+            extra = {"fresh_models": {"labels": len(lrn.prefs), "epochs": stats.epochs,
+                                      "clean_ratio": stats.clean_ratio}}
+        out = {"env_steps": step, **extra,
+               "policy": rollouts(lrn, lrn.sac.actor, make_env(cfg.env, args.seed), args.episodes,
+                                  args.per_episode, fresh)}
         if lrn.sac.prior is not None:
             out["bc_policy"] = rollouts(lrn, lrn.sac.prior, make_env(cfg.env, args.seed), args.episodes,
-                                         args.per_episode)
+                                        args.per_episode, fresh)
         print(json.dumps(out), flush=True)
 
 
