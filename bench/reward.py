@@ -5,6 +5,10 @@ Same data (Hammer-sized pairs: 2 x 50 steps of obs 39 + action 4), same models (
 same seeds. Ours uses the default peer losses ("cached": each model's prediction from its own
 last pass over a pair); "fresh" (peers run on every minibatch) is reported too.
 
+Also the round's query scoring: disagreement over the candidate pairs (10 per query) from a full
+pool (100 episodes x 10 segments), with the ensemble run once per distinct segment (ours) against
+once per candidate side (the per-pair baseline), the two interleaved.
+
     python bench/reward.py --quick
 """
 
@@ -18,8 +22,10 @@ import torch
 from _common import emit
 
 from trend_core.config import RewardConfig, SelectionConfig
+from trend_core.queries import SegmentPool, disagreement_scores, pair_disagreement, uniform_pairs
 from trend_core.reward import RewardEnsemble
 from trend_core.reward_training import PreferenceDataset, RewardTrainer
+from trend_core.segments import Segment
 
 
 def epoch_time(data: PreferenceDataset, epochs: int, method: str, peer_losses: str = "cached",
@@ -33,6 +39,38 @@ def epoch_time(data: PreferenceDataset, epochs: int, method: str, peer_losses: s
     for e in range(1, epochs + 1):
         tr.train_epoch(data, e)
     return (time.perf_counter() - t) / epochs
+
+
+def query_scoring_times(candidates: int, repeats: int) -> tuple[float, float, float]:
+    """Median seconds to score ``candidates`` pairs per pair (baseline) and per segment (ours), and
+    the largest difference between their scores."""
+    rng = np.random.default_rng(1)
+    pool = SegmentPool(100)
+    for e in range(100):
+        for _ in range(10):
+            pool.add(Segment(obs=rng.standard_normal((51, 39)).astype(np.float32),
+                             actions=rng.uniform(-1, 1, (50, 4)).astype(np.float32),
+                             rewards=rng.random(50).astype(np.float32), successes=np.zeros(50, bool),
+                             terminals=np.zeros(50, bool), episode=e))
+    ens, cpu = RewardEnsemble(39, 4, 3, 256, 3, seed=0), torch.device("cpu")
+    cand = uniform_pairs(pool.ids(), candidates, rng)
+
+    def per_pair() -> np.ndarray:
+        o0, a0 = pool.stack(cand[:, 0])
+        o1, a1 = pool.stack(cand[:, 1])
+        return disagreement_scores(ens, np.stack([o0, o1], 1), np.stack([a0, a1], 1), cpu)
+
+    def per_segment() -> np.ndarray:
+        return pair_disagreement(ens, pool, cand, cpu)
+
+    diff = float(np.abs(per_pair() - per_segment()).max())  # (also the warm-up)
+    base, ours = [], []
+    for _ in range(repeats):
+        for f, out in ((per_pair, base), (per_segment, ours), (per_segment, ours), (per_pair, base)):
+            t = time.perf_counter()
+            f()
+            out.append(time.perf_counter() - t)
+    return float(np.median(base)), float(np.median(ours)), diff
 
 
 def main() -> None:
@@ -52,8 +90,14 @@ def main() -> None:
     fresh = epoch_time(data, epochs, method="tri", peer_losses="fresh", bf16=args.bf16)
     print(f"epoch over {pairs} pairs: plain ensemble {plain:.2f}s | tri (cached peers) {tri:.2f}s | "
           f"tri (fresh peers) {fresh:.2f}s")
+    candidates = 300 if args.quick else 1000
+    q_base, q_ours, q_diff = query_scoring_times(candidates, 1 if args.quick else 3)
+    print(f"query scoring, {candidates} candidate pairs: per pair {q_base:.2f}s | per segment {q_ours:.2f}s "
+          f"(scores differ by at most {q_diff:.1e})")
     emit({"bench": "reward", "pairs": pairs, "plain_epoch_s": plain, "tri_epoch_s": tri, "tri_fresh_epoch_s": fresh,
-          "ratio": tri / plain, "ratio_fresh": fresh / plain, "bf16": args.bf16})
+          "ratio": tri / plain, "ratio_fresh": fresh / plain, "bf16": args.bf16,
+          "query_candidates": candidates, "query_per_pair_s": q_base, "query_per_segment_s": q_ours,
+          "query_scoring_ratio": q_ours / q_base, "query_scores_max_diff": q_diff})
 
 
 if __name__ == "__main__":
