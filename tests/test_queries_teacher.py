@@ -25,6 +25,13 @@ def _segment(rng, episode, h=5, obs_dim=3):
                    terminals=np.zeros(h, bool), episode=episode)
 
 
+def _per_pair_scores(ens, pool, pairs):
+    """The reference: disagreement_scores on both sides of every pair, stacked."""
+    o0, a0 = pool.stack(pairs[:, 0])
+    o1, a1 = pool.stack(pairs[:, 1])
+    return disagreement_scores(ens, np.stack([o0, o1], 1), np.stack([a0, a1], 1), torch.device("cpu"))
+
+
 def test_select_top_returns_highest_scores_first():
     assert select_top(np.array([0.1, 0.9, 0.5, 0.7]), 2).tolist() == [1, 3]
 
@@ -39,12 +46,12 @@ def test_disagreement_sampling_keeps_the_highest_std_candidates():
     chosen = sample_queries(pool, 5, np.random.default_rng(42), ens, cpu, multiplier=10)
     # Re-draw the same 50 candidates and score them all.
     cand = uniform_pairs(pool.ids(), 50, np.random.default_rng(42))
-    o0, a0 = pool.stack(cand[:, 0])
-    o1, a1 = pool.stack(cand[:, 1])
-    scores = disagreement_scores(ens, np.stack([o0, o1], 1), np.stack([a0, a1], 1), cpu)
+    scores = _per_pair_scores(ens, pool, cand)
     best = cand[np.argsort(-scores)[:5]]
     assert chosen.tolist() == best.tolist()
     # and the std is the ensemble's std of P[sigma_1 > sigma_0]
+    o0, a0 = pool.stack(cand[:, 0])
+    o1, a1 = pool.stack(cand[:, 1])
     p = ens.preference_probs(torch.as_tensor(np.stack([o0, o1], 1)), torch.as_tensor(np.stack([a0, a1], 1)))
     np.testing.assert_allclose(scores, p.std(0, unbiased=False).numpy(), rtol=1e-5)
 
@@ -57,9 +64,7 @@ def test_pair_disagreement_scores_each_segment_once_with_the_same_result():
     ens = RewardEnsemble(3, 2, k=3, hidden=16, layers=2, seed=2)
     cpu = torch.device("cpu")
     pairs = uniform_pairs(pool.ids(), 400, np.random.default_rng(5))  # many repeats of 30 segments
-    o0, a0 = pool.stack(pairs[:, 0])
-    o1, a1 = pool.stack(pairs[:, 1])
-    ref = disagreement_scores(ens, np.stack([o0, o1], 1), np.stack([a0, a1], 1), cpu)
+    ref = _per_pair_scores(ens, pool, pairs)
     got = pair_disagreement(ens, pool, pairs, cpu, chunk=7)  # chunks smaller than the segments
     assert got.shape == (400,)
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-7)
