@@ -296,3 +296,23 @@ def test_the_learner_keeps_a_prior_only_when_the_prior_term_is_on():
         assert (lrn.sac.prior is not None) == (weight > 0 or end is not None)
         lrn.env_steps = 500
         assert lrn.prior_weight() == pytest.approx(weight if end is None else weight + (end - weight) * 0.5)
+
+
+def test_a_released_prior_holds_its_floor_until_the_release_step_then_falls_to_zero():
+    from trend_core.config import TrendConfig
+    from trend_core.demos import Demos
+    from trend_core.learner import TrendLearner
+
+    rng = np.random.default_rng(0)
+    demo = Demos("button-press-v3", [rng.standard_normal((11, 5)).astype(np.float32)],
+                 [rng.uniform(-1, 1, (10, 2)).astype(np.float32)], [np.zeros(10, np.float32)], [True], [0])
+    cfg = TrendConfig.model_validate({"bc": {"prior_weight": 1.0, "prior_weight_end": 0.1, "prior_decay_steps": 1000,
+                                             "prior_release_at": 3000, "prior_release_steps": 2000,
+                                             "pretrain_steps": 5},
+                                      "train": {"device": "cpu"}, "sac": {"hidden": 8, "layers": 1},
+                                      "reward": {"hidden": 8, "layers": 1}})
+    lrn = TrendLearner(cfg, 5, 2, demo)
+    expected = {0: 1.0, 500: 0.55, 1000: 0.1, 3000: 0.1, 4000: 0.05, 5000: 0.0, 9000: 0.0}
+    for step, weight in expected.items():
+        lrn.env_steps = step
+        assert lrn.prior_weight() == pytest.approx(weight), step

@@ -307,9 +307,14 @@ class TrendLearner:
     def prior_weight(self) -> float:
         """The weight of the pull towards the BC-pretrained policy now (bc.prior_weight, 0: off)."""
         bc = self.cfg.bc
-        if bc.prior_weight_end is None:
-            return bc.prior_weight
-        return linear_schedule(self.env_steps, bc.prior_weight, bc.prior_weight_end, bc.prior_decay_steps)
+        def scheduled(step: int) -> float:
+            if bc.prior_weight_end is None:
+                return bc.prior_weight
+            return linear_schedule(step, bc.prior_weight, bc.prior_weight_end, bc.prior_decay_steps)
+        if bc.prior_release_at is None or self.env_steps <= bc.prior_release_at:
+            return scheduled(self.env_steps)
+        held = scheduled(bc.prior_release_at)
+        return linear_schedule(self.env_steps - bc.prior_release_at, held, 0.0, bc.prior_release_steps)
 
     def update(self) -> dict[str, torch.Tensor]:
         """One SAC step; with demos, alpha(t) of the batch is demo data for the BC term."""
