@@ -3,8 +3,10 @@
 Baseline ("plain SAC"): the way single-file implementations write it — two separate Q networks
 with their own forward passes, one optimiser each for Q, actor and temperature, fp32, no BC term.
 Ours: TrendLearner.update() — replay sampling, the alpha(t) demo share, SAC + lambda_BC * BC,
-fused twin critics — in fp32 and with bf16 autocast. Same sizes: batch 256 and 512, 3x256
-networks, obs 39, action 4, replay of 100k transitions, one target update every 2 steps.
+fused twin critics — in fp32, with bf16 autocast, and with bf16 and its two loss graphs compiled
+(sac.compile, the protocol's setting; "ratio" is this one, "ratio_eager" the eager bf16 one).
+Same sizes: batch 256 and 512, 3x256 networks, obs 39, action 4, replay of 100k transitions, one
+target update every 2 steps.
 
 Both are warmed up, then timed in alternating chunks; the figure is the median of the per-chunk
 ratios with its range. The update's FLOPs (counted by torch) against what a back-to-back run of its
@@ -121,12 +123,12 @@ def plain_stepper(data, batch: int, device: torch.device) -> Callable[[], None]:
     return step
 
 
-def ours_stepper(data, batch: int, bf16: bool, device: torch.device) -> Callable[[], None]:
+def ours_stepper(data, batch: int, bf16: bool, device: torch.device, compile_: bool = False) -> Callable[[], None]:
     from trend_core.config import load_config
     from trend_core.demos import Demos
     from trend_core.learner import TrendLearner
 
-    cfg = load_config(environ={}, overrides={"sac": {"bf16": bf16, "batch_size": batch},
+    cfg = load_config(environ={}, overrides={"sac": {"bf16": bf16, "batch_size": batch, "compile": compile_},
                                              "train": {"device": str(device)}})
     rng = np.random.default_rng(1)
     demo = Demos("button-press-v3", [rng.standard_normal((501, OBS)).astype(np.float32)],
@@ -215,21 +217,27 @@ def main() -> None:
                               "chunks": chunks, "per_chunk": per_chunk, "warmup": args.warmup}
     for batch in (256, 512):
         steppers = {"plain": plain_stepper(data, batch, device), "ours_fp32": ours_stepper(data, batch, False, device),
-                    "ours_bf16": ours_stepper(data, batch, True, device)}
+                    "ours_bf16": ours_stepper(data, batch, True, device),
+                    "ours_bf16_compiled": ours_stepper(data, batch, True, device, compile_=True)}
         rates = interleaved(steppers, chunks, per_chunk, args.warmup, device)
-        ratio = [o / b for o, b in zip(rates["ours_bf16"], rates["plain"], strict=True)]
-        ratio32 = [o / b for o, b in zip(rates["ours_fp32"], rates["plain"], strict=True)]
-        flops = update_flops(steppers["ours_bf16"])
+
+        def over_plain(name: str, rates: dict[str, list[float]] = rates) -> dict[str, float]:
+            return _stats([o / b for o, b in zip(rates[name], rates["plain"], strict=True)])
+
+        flops = update_flops(steppers["ours_bf16"])  # the compiled update does the same arithmetic
         peak = matmul_peak(batch, True, device)
-        ups = float(np.median(rates["ours_bf16"]))
-        res = {"updates_per_s": {k: _stats(v) for k, v in rates.items()}, "ratio": _stats(ratio),
-               "ratio_fp32": _stats(ratio32), "update_gflop": flops / 1e9, "matmul_peak_gflops": peak / 1e9,
-               "peak_fraction": ups * flops / peak}
+        ups = float(np.median(rates["ours_bf16_compiled"]))
+        res = {"updates_per_s": {k: _stats(v) for k, v in rates.items()}, "ratio": over_plain("ours_bf16_compiled"),
+               "ratio_eager": over_plain("ours_bf16"), "ratio_fp32": over_plain("ours_fp32"),
+               "update_gflop": flops / 1e9, "matmul_peak_gflops": peak / 1e9, "peak_fraction": ups * flops / peak}
         out[f"batch_{batch}"] = res
+        r = res["ratio"]
         print(f"batch {batch}: plain {res['updates_per_s']['plain']['median']:.1f} | ours fp32 "
-              f"{res['updates_per_s']['ours_fp32']['median']:.1f} | ours bf16 {ups:.1f} updates/s; ratio bf16 "
-              f"{res['ratio']['median']:.2f} [{res['ratio']['min']:.2f}, {res['ratio']['max']:.2f}] fp32 "
-              f"{res['ratio_fp32']['median']:.2f}; {flops / 1e9:.2f} GFLOP an update, "
+              f"{res['updates_per_s']['ours_fp32']['median']:.1f} | bf16 "
+              f"{res['updates_per_s']['ours_bf16']['median']:.1f} | bf16 compiled {ups:.1f} updates/s; "
+              f"ratio compiled {r['median']:.2f} [{r['min']:.2f}, {r['max']:.2f}], eager bf16 "
+              f"{res['ratio_eager']['median']:.2f}, fp32 {res['ratio_fp32']['median']:.2f}; "
+              f"{flops / 1e9:.2f} GFLOP an update, "
               f"{100 * res['peak_fraction']:.0f}% of the {peak / 1e9:.0f} GFLOP/s its matmul shapes reach in bf16")
     b512, b256 = out["batch_512"], out["batch_256"]
     out.update(ratio=b512["ratio"]["median"], ratio_256=b256["ratio"]["median"],  # type: ignore[index]

@@ -22,9 +22,10 @@ TINY = {
 }
 
 
-def _cfg(**train):
+def _cfg(compile_: bool = False, **train):
     over = json.loads(json.dumps(TINY))
     over["train"].update(train)
+    over["sac"]["compile"] = compile_
     return load_config(environ={}, overrides=over)
 
 
@@ -70,18 +71,20 @@ checkpoint_every = 200
 
 
 @pytest.mark.slow
-def test_restored_checkpoint_continues_with_identical_actions_and_losses(tmp_path):
-    straight = Trainer(_cfg(), tmp_path / "straight", progress=False)
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
+def test_restored_checkpoint_continues_with_identical_actions_and_losses(tmp_path, compiled):
+    straight = Trainer(_cfg(compiled), tmp_path / "straight", progress=False)
     straight.train()
     straight.close()
+    assert straight.learner.sac._actor_loss_fn.state == ("compiled" if compiled else "eager")
 
     # A second run stopped at 200 steps, then resumed in a fresh Trainer up to 400.
-    half = Trainer(_cfg(total_steps=200), tmp_path / "resumed", progress=False)
+    half = Trainer(_cfg(compiled, total_steps=200), tmp_path / "resumed", progress=False)
     half.train()
     half.close()
     ckpts = sorted((tmp_path / "resumed" / "checkpoints").glob("*.pt"))
     assert ckpts[-1].name == "ckpt_000000200.pt"
-    resumed = Trainer(_cfg(), tmp_path / "resumed", progress=False)
+    resumed = Trainer(_cfg(compiled), tmp_path / "resumed", progress=False)
     resumed.train(resume=True)
     resumed.close()
 

@@ -152,6 +152,10 @@ class SACConfig(_Section):
     updates_per_step: float = Field(1.0, gt=0)
     replay_capacity: int = Field(1_000_000, ge=1000)
     bf16: bool = False  # bf16 autocast for SAC updates
+    # torch.compile the update's two loss graphs, forward and backward (trend_core/kernels.py; eager
+    # where it cannot compile). Same method, the last bits differ from eager: a run repeats bit for
+    # bit with the same setting on the same machine. Off in the schema so tests stay eager and quick.
+    compile: bool = False
     # What SAC sees: "std" rescales r_hat to unit standard deviation over the replay buffer at each
     # relabel (beyond the paper). A Bradley-Terry model trained on noisy labels learns a small reward
     # scale (std ~0.03 per step at eps = 0.4, ~0.2 at eps = 0), so SAC's entropy bonus outweighs it and

@@ -8,7 +8,8 @@ device) it falls back to foreach.
 
 Compiled: the reward ensemble's training forward pass through torch.compile (Inductor), which
 fuses each layer's activation and dtype casts into one pass over the (K, rows, 256) activations
-(reward.compile). A compiled function is tried once, forward and backward, on a small input; where
+(reward.compile), and SAC's two loss graphs, critic and actor, each forward and backward
+(sac.compile). A compiled function is tried once, forward and backward, on a small input; where
 that fails (no C++ compiler, an unsupported platform) the eager function is used, with a warning.
 """
 
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable, Iterable
+from typing import Any
 
 import torch
 
@@ -29,25 +31,45 @@ def adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
 
 
 class MaybeCompiled:
-    """``fn`` compiled (dynamic shapes), or ``fn`` itself where compiling it fails the self-test.
-    ``probe()`` returns example arguments; the self-test runs on them at the first call."""
+    """``fn`` compiled (``dynamic``: torch.compile's; None compiles for the first shapes and
+    generalises at the first recompile; ``batch_dynamic``: the tensors' leading dimensions are
+    dynamic from the start, the rest static), or ``fn`` itself where compiling it fails the self-test.
+    The self-test runs at the first call, forward and backward, on ``probe()``'s example arguments
+    (None: on the first call's own; the gradients it leaves are the caller's to clear); ``reduce``
+    turns ``fn``'s output into the scalar it backpropagates. The RNG state is restored afterwards,
+    so a run's random stream does not depend on the self-test."""
 
-    def __init__(self, fn: Callable[..., torch.Tensor], enabled: bool, probe: Callable[[], tuple]):
-        self.fn, self.probe = fn, probe
-        self.compiled: Callable[..., torch.Tensor] | None = None
+    def __init__(self, fn: Callable[..., Any], enabled: bool, probe: Callable[[], tuple] | None,
+                 what: str = "the reward ensemble", reduce: Callable[[Any], torch.Tensor] | None = None,
+                 options: dict | None = None, dynamic: bool | None = True, batch_dynamic: bool = False):
+        self.fn, self.probe, self.what, self.options, self.dynamic = fn, probe, what, options, dynamic
+        self.batch_dynamic = batch_dynamic
+        self.reduce = reduce or (lambda out: out.float().sum())
+        self.compiled: Callable[..., Any] | None = None
         self.state = "pending" if enabled else "eager"
 
-    def _self_test(self) -> None:
+    def _self_test(self, args: tuple) -> None:
         try:
-            compiled = torch.compile(self.fn, dynamic=True)
-            compiled(*self.probe()).float().sum().backward()
+            compiled = torch.compile(self.fn, dynamic=self.dynamic, options=self.options)
+            with torch.random.fork_rng(devices=[]):
+                self.reduce(compiled(*(self.probe() if self.probe is not None else args))).backward()
             self.compiled, self.state = compiled, "compiled"
         except Exception as e:  # noqa: BLE001 - any failure to compile means: run eager
             warnings.warn(f"torch.compile unavailable here ({type(e).__name__}: {str(e)[:200]}); "
-                          "running the reward ensemble eagerly", RuntimeWarning, stacklevel=3)
+                          f"running {self.what} eagerly", RuntimeWarning, stacklevel=3)
             self.state = "eager"
 
-    def __call__(self, *args: torch.Tensor) -> torch.Tensor:
+    def __call__(self, *args: Any) -> Any:
+        if self.batch_dynamic and self.state != "eager":
+            self._mark_batch_dims(args)
         if self.state == "pending":
-            self._self_test()
+            self._self_test(args)
         return (self.compiled or self.fn)(*args)
+
+    @staticmethod
+    def _mark_batch_dims(args: tuple) -> None:
+        # Dynamic in the leading (batch) dimension only, from the first call on: one kernel for every
+        # batch split, so a run resumed at any step runs the very kernels it ran before.
+        for a in args:
+            if isinstance(a, torch.Tensor) and a.ndim:
+                torch._dynamo.maybe_mark_dynamic(a, 0)

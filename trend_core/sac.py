@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trend_core.config import SACConfig
-from trend_core.kernels import adam
+from trend_core.kernels import MaybeCompiled, adam
 from trend_core.nets import EnsembleLayerNorm, EnsembleLinear, mlp
 
 
@@ -132,6 +132,18 @@ class SAC:
         self._target_params = list(self.critic_target.parameters())
         self.updates = 0
         self.prior: Actor | None = None  # the frozen BC policy (bc.prior_weight), set by snapshot_prior
+        # The two loss graphs, compiled where sac.compile asks and torch can (kernels.MaybeCompiled).
+        # Inductor's own RNG would draw different noise from eager's: fallback_random keeps torch's.
+        # Dynamic in the batch dimension only (alpha(t) moves rows between the replay and demo parts;
+        # fully dynamic kernels, the feature sizes too, ran ~10% slower); each self-test runs on the
+        # first update's own batch (its gradients are cleared before the update's backward).
+        opts = {"fallback_random": True}
+        self._critic_loss_fn = MaybeCompiled(self._critic_loss, cfg.compile, None,
+                                             "SAC's critic loss", options=opts, dynamic=None,
+                                             batch_dynamic=True)
+        self._actor_loss_fn = MaybeCompiled(self._actor_loss, cfg.compile, None, "SAC's actor loss",
+                                            reduce=lambda out: out["total"], options=opts, dynamic=None,
+                                            batch_dynamic=True)
 
     def snapshot_prior(self) -> None:
         """Freeze a copy of the actor as it is now (after BC pretraining) as the prior policy."""
@@ -152,6 +164,52 @@ class SAC:
         a = self.actor.mean_action(o) if deterministic else self.actor.sample(o)[0]
         return a.squeeze(0).cpu().numpy()
 
+    def _critic_loss(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor, reward: torch.Tensor,
+                     not_done: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        """L_critic (eq. at the top): both critics against the clipped double-Q soft target."""
+        with self._autocast():
+            with torch.no_grad():
+                next_a, next_logp, _ = self.actor.sample(next_obs)
+                next_q = self.critic_target(next_obs, next_a).float()
+                target = critic_target(reward, not_done, next_q, next_logp.float(), alpha, self.cfg.discount)
+            q = self.critic(obs, act).float()
+            return ((q - target.unsqueeze(0)) ** 2).mean(1).sum()
+
+    def _actor_loss(self, actor_obs: torch.Tensor, bc_obs: torch.Tensor | None, bc_act: torch.Tensor | None,
+                    alpha: torch.Tensor, lambda_bc: torch.Tensor, prior_weight: torch.Tensor,
+                    q_normalize: bool, filter_bc: bool, use_prior: bool) -> dict[str, torch.Tensor]:
+        """L_actor (+ lambda_BC * BC, + the prior term): the total to backpropagate, its parts, and
+        log pi of the sampled actions (the temperature's loss reads it). bc_obs None: no BC term."""
+        n_sac = len(actor_obs)
+        out: dict[str, torch.Tensor] = {}
+        with self._autocast():
+            # One actor pass over the SAC rows and the demo rows: both terms read the same weights.
+            mu, log_std = self.actor(torch.cat([actor_obs, bc_obs]) if bc_obs is not None else actor_obs)
+            a, logp, mean_a = Actor.sample_from(mu[:n_sac], log_std[:n_sac])
+            logp = logp.float()
+            q_pi = self.critic(actor_obs, a).float().min(0).values
+            actor_loss = (alpha * logp - q_pi).mean()
+            total = actor_loss
+            if q_normalize:
+                out["q_scale"] = q_pi.detach().abs().mean().clamp(min=1e-3)
+                total = actor_loss / out["q_scale"]
+            if bc_obs is not None:
+                bc_mean = torch.tanh(mu[n_sac:])
+                keep = q_filter(self.critic, bc_obs, bc_act, bc_mean) if filter_bc else None
+                l_bc = bc_loss(bc_mean, bc_act, keep).float()
+                total = total + lambda_bc * l_bc
+                out["bc_loss"] = l_bc.detach()
+                if keep is not None:
+                    out["bc_kept"] = keep.mean()
+            if use_prior:
+                with torch.no_grad():
+                    prior_a = self.prior.mean_action(actor_obs)
+                l_prior = ((mean_a - prior_a) ** 2).sum(-1).mean().float()
+                total = total + prior_weight * l_prior
+                out["prior_loss"] = l_prior.detach()
+        out.update(total=total, actor_loss=actor_loss.detach(), logp=logp.detach())
+        return out
+
     def update(self, critic_batch: dict[str, torch.Tensor], actor_obs: torch.Tensor,
                bc_obs: torch.Tensor | None = None, bc_act: torch.Tensor | None = None,
                lambda_bc: float = 0.0, q_normalize: bool = False, filter_bc: bool = False,
@@ -162,61 +220,34 @@ class SAC:
         prior_weight weighs the squared distance to the prior policy's mean action on actor_obs.
         Returns detached tensors (:func:`as_floats` reads them when they are logged)."""
         cfg = self.cfg
-        info: dict[str, torch.Tensor] = {}
-        with self._autocast():
-            with torch.no_grad():
-                next_a, next_logp, _ = self.actor.sample(critic_batch["next_obs"])
-                next_q = self.critic_target(critic_batch["next_obs"], next_a).float()
-                target = critic_target(critic_batch["reward"], critic_batch["not_done"], next_q,
-                                       next_logp.float(), self.alpha.detach(), cfg.discount)
-            q = self.critic(critic_batch["obs"], critic_batch["act"]).float()
-            critic_loss = ((q - target.unsqueeze(0)) ** 2).mean(1).sum()
+        alpha = self.alpha.detach()
+        critic_loss = self._critic_loss_fn(critic_batch["obs"], critic_batch["act"], critic_batch["next_obs"],
+                                           critic_batch["reward"], critic_batch["not_done"], alpha)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
-        info["critic_loss"] = critic_loss.detach()
+        info: dict[str, torch.Tensor] = {"critic_loss": critic_loss.detach()}
 
         if self.updates >= cfg.actor_delay_updates and self.updates % cfg.actor_update_every == 0:
             # The actor's loss reaches the critic only through the action: with the critic's weights
             # frozen, backward skips their gradients (a third of the actor phase's matmuls), which
             # the next critic step would discard anyway.
             self.critic.requires_grad_(False)
-            n_sac = len(actor_obs)
             use_bc = bc_obs is not None and lambda_bc > 0 and len(bc_obs) > 0
-            with self._autocast():
-                # One actor pass over the SAC rows and the demo rows: both terms read the same weights.
-                mu, log_std = self.actor(torch.cat([actor_obs, bc_obs]) if use_bc else actor_obs)
-                a, logp, mean_a = Actor.sample_from(mu[:n_sac], log_std[:n_sac])
-                logp = logp.float()
-                q_pi = self.critic(actor_obs, a).float().min(0).values
-                actor_loss = (self.alpha.detach() * logp - q_pi).mean()
-                q_scale = q_pi.detach().abs().mean().clamp(min=1e-3) if q_normalize else None
-                total = actor_loss if q_scale is None else actor_loss / q_scale
-                if use_bc:
-                    bc_mean = torch.tanh(mu[n_sac:])
-                    keep = q_filter(self.critic, bc_obs, bc_act, bc_mean) if filter_bc else None
-                    l_bc = bc_loss(bc_mean, bc_act, keep).float()
-                    total = total + lambda_bc * l_bc
-                    info["bc_loss"] = l_bc.detach()
-                    if keep is not None:
-                        info["bc_kept"] = keep.mean()
-                if prior_weight > 0 and self.prior is not None:
-                    with torch.no_grad():
-                        prior_a = self.prior.mean_action(actor_obs)
-                    l_prior = ((mean_a - prior_a) ** 2).sum(-1).mean().float()
-                    total = total + prior_weight * l_prior
-                    info["prior_loss"] = l_prior.detach()
+            out = self._actor_loss_fn(actor_obs, bc_obs if use_bc else None, bc_act if use_bc else None, alpha,
+                                      torch.tensor(float(lambda_bc), device=self.device),
+                                      torch.tensor(float(prior_weight), device=self.device), q_normalize,
+                                      filter_bc and use_bc, prior_weight > 0 and self.prior is not None)
             self.actor_opt.zero_grad(set_to_none=True)
-            total.backward()
+            out.pop("total").backward()
             self.critic.requires_grad_(True)
             self.actor_opt.step()
-            alpha_loss = (self.alpha * (-logp.detach() - self.target_entropy)).mean()
+            logp = out.pop("logp")
+            alpha_loss = (self.alpha * (-logp - self.target_entropy)).mean()
             self.alpha_opt.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_opt.step()
-            info.update(actor_loss=actor_loss.detach(), alpha=self.alpha.detach(), entropy=-logp.detach().mean())
-            if q_scale is not None:
-                info["q_scale"] = q_scale
+            info.update(out, alpha=self.alpha.detach(), entropy=-logp.mean())
 
         if self.updates % cfg.target_update_every == 0:
             with torch.no_grad():
