@@ -15,6 +15,11 @@ agree that it is good there.
 labels at once for N epochs and reports every rollout's r_hat under them too ("r_hat_fresh"): where
 the run's own models and fresh ones disagree on the same labels, the error is in how the run's
 models were trained (e.g. carried models rejecting labels against their belief), not in the labels.
+
+--continue-epochs N instead trains the run's own models one more round on the same labels ("r_hat_fresh"
+then holds them), with --set KEY=VALUE changes to the reward/selection config first (e.g.
+reward.rewarm_each_round=true): a reward-training variant screened at the checkpoint where it matters,
+in minutes instead of a whole run.
 """
 
 from __future__ import annotations
@@ -68,6 +73,26 @@ def rollouts(lrn: TrendLearner, actor, env, episodes: int, per_episode: bool = F
     return {**out, "episodes": detail} if per_episode else out
 
 
+def continued(lrn: TrendLearner, cfg: TrendConfig, epochs: int, sets: list[str]) -> tuple[RewardEnsemble, dict]:
+    """The run's own reward models after one more round on its labels, with ``sets`` applied."""
+    import copy
+    import json as _json
+
+    doc = cfg.model_dump()
+    for s in sets:
+        key, value = s.split("=", 1)
+        section, name = key.split(".", 1)
+        doc[section][name] = _json.loads(value) if value not in ("true", "false") else value == "true"
+    new = TrendConfig.model_validate(doc)
+    ensemble = copy.deepcopy(lrn.ensemble)
+    trainer = RewardTrainer(ensemble, new.reward.model_copy(update={"epochs": epochs}), new.selection,
+                            torch.device("cpu"), cfg.train.seed)
+    trainer.load_state_dict(lrn.reward_trainer.state_dict())
+    stats = trainer.train_round(lrn.prefs)
+    return ensemble, {"continued": {"labels": len(lrn.prefs), "epochs": stats.epochs, "sets": sets,
+                                    "clean_ratio": stats.clean_ratio}}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir")
@@ -77,6 +102,10 @@ def main() -> None:
     p.add_argument("--per-episode", action="store_true", help="each episode's positions, returns and spread")
     p.add_argument("--retrain-epochs", type=int, default=0, help="also score under fresh models trained on "
                    "the checkpoint's labels for this many epochs (0: not)")
+    p.add_argument("--continue-epochs", type=int, default=0, help="train the run's own models one more round "
+                   "for this many epochs (with --set changes) and score under them")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="reward.* / selection.* changes for --continue-epochs")
     args = p.parse_args()
     torch.set_num_threads(1)
     run = Path(args.run_dir)
@@ -96,6 +125,8 @@ def main() -> None:
             stats = trainer.train_round(lrn.prefs)
             extra = {"fresh_models": {"labels": len(lrn.prefs), "epochs": stats.epochs,
                                       "clean_ratio": stats.clean_ratio}}
+        if args.continue_epochs:
+            fresh, extra = continued(lrn, cfg, args.continue_epochs, args.set)
         out = {"env_steps": step, **extra,
                "policy": rollouts(lrn, lrn.sac.actor, make_env(cfg.env, args.seed), args.episodes,
                                   args.per_episode, fresh)}

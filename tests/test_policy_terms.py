@@ -316,3 +316,28 @@ def test_a_released_prior_holds_its_floor_until_the_release_step_then_falls_to_z
     for step, weight in expected.items():
         lrn.env_steps = step
         assert lrn.prior_weight() == pytest.approx(weight), step
+
+
+def _actor_grads_with_q_offset(offset: float, q_scale: str) -> list[torch.Tensor]:
+    """The actor's gradient from the normalised SAC term when every Q-value is shifted by ``offset``."""
+    from trend_core.config import SACConfig
+    from trend_core.sac import SAC
+
+    torch.manual_seed(0)
+    sac = SAC(6, 2, SACConfig(hidden=16, layers=2), torch.device("cpu"))
+    with torch.no_grad():
+        sac.critic.out.bias += offset
+    obs = torch.randn(64, 6, generator=torch.Generator().manual_seed(1))
+    torch.manual_seed(2)  # the same action noise for every call
+    out = sac._actor_loss(obs, None, None, torch.tensor(0.0), torch.tensor(0.0), torch.tensor(0.0),
+                          True, False, False, q_scale == "std")
+    return list(torch.autograd.grad(out["total"], list(sac.actor.parameters())))
+
+
+def test_the_std_q_scale_makes_the_sac_term_blind_to_the_rewards_offset():
+    # A preference reward's offset is arbitrary: with q_scale="std" adding a constant to every Q-value
+    # leaves the normalised actor gradient as it was; TD3+BC's mean |Q| shrinks it.
+    for q_scale, same in (("std", True), ("mean_abs", False)):
+        base, shifted = _actor_grads_with_q_offset(0.0, q_scale), _actor_grads_with_q_offset(50.0, q_scale)
+        close = all(torch.allclose(a, b, rtol=1e-3, atol=1e-6) for a, b in zip(base, shifted, strict=True))
+        assert close == same, q_scale

@@ -91,3 +91,20 @@ def test_reinit_every_one_is_reinit_each_round():
         t.train_round(data)
         t.train_round(data)
     assert all(torch.equal(x, y) for x, y in zip(_weights(a), _weights(b), strict=True))
+
+
+def test_rewarm_each_round_restarts_the_keep_rate_warm_up_for_carried_models():
+    data = _data()
+    cfg = RewardConfig(hidden=16, batch_size=16, epochs=2, rewarm_each_round=True, early_stop_acc=1.0)
+    t = RewardTrainer(RewardEnsemble(OBS, ACT, 3, 16, 2, seed=0), cfg,
+                      SelectionConfig(method="tri", keep_rate_warmup_epochs=2), torch.device("cpu"), seed=0)
+    t.train_round(data, epochs=3)
+    before = _weights(t)
+    # Second round: every pair kept in its first epoch again, yet the models are carried, not fresh.
+    assert t.train_round(data, epochs=1).selected_frac == 1.0
+    assert not t.fresh_round()
+    fresh = _trainer(True, warmup=2)
+    fresh.train_round(data, epochs=3)
+    fresh.train_round(data, epochs=1)
+    assert not all(torch.equal(x, y) for x, y in zip(_weights(t), _weights(fresh), strict=True))
+    assert not all(torch.equal(x, y) for x, y in zip(_weights(t), before, strict=True))

@@ -78,6 +78,11 @@ class RewardConfig(_Section):
     # (a screen's carried models rated a far corner like a press while fresh models trained on the
     # same labels rated it below a miss). A fresh start every N rounds bounds how long it lasts.
     reinit_every: int = Field(0, ge=0)
+    # Beyond the paper (off): carried models, but the selector's keep-rate warm-up
+    # (selection.keep_rate_warmup_epochs) restarts every round, so each round's first epochs train
+    # on (nearly) every label before small-loss selection narrows again: labels that contradict what
+    # the models believe get a hearing every round instead of only in the run's first epochs.
+    rewarm_each_round: bool = False
 
 
 class RimeConfig(_Section):
@@ -198,6 +203,12 @@ class BCConfig(_Section):
     # Beyond the paper (off): divide the SAC term by the batch's mean |Q| (TD3+BC's normalisation),
     # so lambda_bc weighs the BC term against a unit-scale RL term whatever r_hat's scale is.
     q_normalize: bool = False
+    # Beyond the paper: what q_normalize divides by. "mean_abs" is TD3+BC's E|Q|; but a preference
+    # reward's offset is arbitrary (Bradley-Terry sees only differences), and E|Q| grows with it, so
+    # the BC/SAC balance would hang on an offset no label fixes (E|Q| ~ 25-35 for TREND's r-hat
+    # against ~75 for the true reward at the same point of a run). "std", Q's spread over the batch's
+    # states, is offset-free.
+    q_scale: Literal["mean_abs", "std"] = "mean_abs"
     # Beyond the paper (off): Q-filtered BC (Nair et al. 2018). The BC term counts only demo states
     # where the critic rates the demo action above the policy's mean action, so the demo holds the
     # policy while the learned reward cannot yet justify leaving it, and lets go where it can.

@@ -329,7 +329,7 @@ class TrendLearner:
             crit, e = to_tensors(critic_np, self.device), to_tensors(eb, self.device)
             actor_obs = crit["obs"][: bs - n_exp]
             info = self.sac.update(crit, actor_obs, e["obs"], e["act"], self.lambda_bc(), cfg.bc.q_normalize,
-                                   cfg.bc.q_filter, self.prior_weight())
+                                   cfg.bc.q_filter, self.prior_weight(), cfg.bc.q_scale)
         else:
             crit = to_tensors(rb, self.device)
             info = self.sac.update(crit, crit["obs"])

@@ -115,8 +115,9 @@ class RewardTrainer:
         for epoch in range(epochs):
             # The selector's warm-up counts epochs over the whole run, not per round: only a
             # model that has not yet learned anything should train on every pair (with fresh
-            # models each round, that is every round's first epochs).
-            ep = self.train_epoch(data, epoch if fresh else self.epochs_done)
+            # models each round, that is every round's first epochs). reward.rewarm_each_round
+            # restarts it every round for carried models too.
+            ep = self.train_epoch(data, epoch if fresh or self.cfg.rewarm_each_round else self.epochs_done)
             self.selector.end_epoch()
             self.epochs_done += 1
             stats.epochs = epoch + 1

@@ -6,6 +6,7 @@
 
 Options beyond the paper (each off by default, each a config key):
     bc.q_normalize   the SAC term divided by E|min_i Q_i| (TD3+BC), so lambda_BC does not depend on r_hat's scale
+                     (bc.q_scale="std": by std_batch(min_i Q_i), which does not depend on r_hat's offset either)
     bc.q_filter      the BC term only on demo states where min_i Q_i(s, a_demo) > min_i Q_i(s, mu(s))
                      (Nair et al. 2018): the demo holds the policy only where the critic still rates it higher
     sac.critic_layernorm  LayerNorm after every hidden layer of the critics (RLPD, Ball et al. 2023)
@@ -177,7 +178,8 @@ class SAC:
 
     def _actor_loss(self, actor_obs: torch.Tensor, bc_obs: torch.Tensor | None, bc_act: torch.Tensor | None,
                     alpha: torch.Tensor, lambda_bc: torch.Tensor, prior_weight: torch.Tensor,
-                    q_normalize: bool, filter_bc: bool, use_prior: bool) -> dict[str, torch.Tensor]:
+                    q_normalize: bool, filter_bc: bool, use_prior: bool,
+                    q_scale_std: bool = False) -> dict[str, torch.Tensor]:
         """L_actor (+ lambda_BC * BC, + the prior term): the total to backpropagate, its parts, and
         log pi of the sampled actions (the temperature's loss reads it). bc_obs None: no BC term."""
         n_sac = len(actor_obs)
@@ -191,7 +193,8 @@ class SAC:
             actor_loss = (alpha * logp - q_pi).mean()
             total = actor_loss
             if q_normalize:
-                out["q_scale"] = q_pi.detach().abs().mean().clamp(min=1e-3)
+                q = q_pi.detach()
+                out["q_scale"] = (q.std() if q_scale_std else q.abs().mean()).clamp(min=1e-3)
                 total = actor_loss / out["q_scale"]
             if bc_obs is not None:
                 bc_mean = torch.tanh(mu[n_sac:])
@@ -213,9 +216,10 @@ class SAC:
     def update(self, critic_batch: dict[str, torch.Tensor], actor_obs: torch.Tensor,
                bc_obs: torch.Tensor | None = None, bc_act: torch.Tensor | None = None,
                lambda_bc: float = 0.0, q_normalize: bool = False, filter_bc: bool = False,
-               prior_weight: float = 0.0) -> dict[str, torch.Tensor]:
+               prior_weight: float = 0.0, q_scale: str = "mean_abs") -> dict[str, torch.Tensor]:
         """One SAC(+BC) step. The critic trains on critic_batch, the actor's SAC term on actor_obs,
-        its BC term on (bc_obs, bc_act); q_normalize divides the SAC term by mean |Q| (no gradient);
+        its BC term on (bc_obs, bc_act); q_normalize divides the SAC term by mean |Q| (q_scale "std":
+        by Q's spread over the batch; no gradient either way);
         filter_bc keeps the BC term only where Q rates the demo action higher (:func:`q_filter`);
         prior_weight weighs the squared distance to the prior policy's mean action on actor_obs.
         Returns detached tensors (:func:`as_floats` reads them when they are logged)."""
@@ -237,7 +241,8 @@ class SAC:
             out = self._actor_loss_fn(actor_obs, bc_obs if use_bc else None, bc_act if use_bc else None, alpha,
                                       torch.tensor(float(lambda_bc), device=self.device),
                                       torch.tensor(float(prior_weight), device=self.device), q_normalize,
-                                      filter_bc and use_bc, prior_weight > 0 and self.prior is not None)
+                                      filter_bc and use_bc, prior_weight > 0 and self.prior is not None,
+                                      q_scale == "std")
             self.actor_opt.zero_grad(set_to_none=True)
             out.pop("total").backward()
             self.critic.requires_grad_(True)
