@@ -316,6 +316,10 @@ def test_a_released_prior_holds_its_floor_until_the_release_step_then_falls_to_z
     for step, weight in expected.items():
         lrn.env_steps = step
         assert lrn.prior_weight() == pytest.approx(weight), step
+    lrn.cfg = cfg.model_copy(update={"bc": cfg.bc.model_copy(update={"prior_release_to": 0.04})})
+    for step, weight in {3000: 0.1, 4000: 0.07, 5000: 0.04, 9000: 0.04}.items():  # released to a lower floor
+        lrn.env_steps = step
+        assert lrn.prior_weight() == pytest.approx(weight), step
 
 
 def _actor_grads_with_q_offset(offset: float, q_scale: str) -> list[torch.Tensor]:

@@ -226,11 +226,12 @@ class BCConfig(_Section):
     prior_weight_end: float | None = Field(None, ge=0)
     prior_decay_steps: int = Field(100_000, ge=1)
     # Beyond the paper (None: never): from env step prior_release_at the prior's weight, whatever the
-    # schedule above gives there, falls linearly to 0 over prior_release_steps. A floor (prior_weight_end
+    # schedule above gives there, moves linearly to prior_release_to over prior_release_steps. A floor (prior_weight_end
     # > 0) keeps a learned reward from being exploited while it is still poor but caps the ceiling too;
     # a late release keeps the first and lifts the second.
     prior_release_at: int | None = Field(None, ge=0)
     prior_release_steps: int = Field(20_000, ge=1)
+    prior_release_to: float = Field(0.0, ge=0)  # the weight the release ends at
 
 
 class TrainConfig(_Section):

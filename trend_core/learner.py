@@ -314,7 +314,7 @@ class TrendLearner:
         if bc.prior_release_at is None or self.env_steps <= bc.prior_release_at:
             return scheduled(self.env_steps)
         held = scheduled(bc.prior_release_at)
-        return linear_schedule(self.env_steps - bc.prior_release_at, held, 0.0, bc.prior_release_steps)
+        return linear_schedule(self.env_steps - bc.prior_release_at, held, bc.prior_release_to, bc.prior_release_steps)
 
     def update(self) -> dict[str, torch.Tensor]:
         """One SAC step; with demos, alpha(t) of the batch is demo data for the BC term."""
