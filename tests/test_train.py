@@ -115,3 +115,27 @@ def test_fresh_run_clears_an_old_one(tmp_path):
     shutil.copy(run / "metrics.jsonl", tmp_path / "old.jsonl")
     Trainer(_cfg(total_steps=200), run, progress=False).train(resume=False)
     assert len(RunFolder(run).read_metrics("bc_pretrain")) == 1
+
+
+def test_a_run_resumed_with_changed_settings_names_them_and_keeps_the_old_config(tmp_path):
+    run = tmp_path / "r"
+    t = Trainer(_cfg(total_steps=200), run, progress=False)
+    t.train()
+    t.close()
+    same = Trainer(_cfg(total_steps=300), run, progress=False)  # a longer budget only: total_steps differs
+    same.train()
+    same.close()
+    changed = _cfg(total_steps=400)
+    changed = changed.model_copy(update={"bc": changed.bc.model_copy(update={"prior_weight": 0.5})})
+    t = Trainer(changed, run, progress=False)
+    t.train()
+    t.close()
+    records = RunFolder(run).read_metrics("resumed")
+    assert [r["env_steps"] for r in records] == [200, 300]
+    assert records[0]["changed"] == ["train.total_steps"]
+    assert records[1]["changed"] == ["bc.prior_weight", "train.total_steps"]
+    assert json.loads((run / "config.json").read_text())["bc"]["prior_weight"] == 0.5
+    assert json.loads((run / "config.before_300.json").read_text())["bc"]["prior_weight"] == 0.0
+    assert json.loads((run / "config.before_200.json").read_text())["train"]["total_steps"] == 200
+    Trainer(_cfg(total_steps=200), run, progress=False).train(resume=False)  # starting over forgets them
+    assert not list(run.glob("config.before_*.json"))

@@ -136,7 +136,10 @@ class Trainer:
         cfg, lrn = self.cfg, self.learner
         total = cfg.train.total_steps
         resumed = resume and self.resume()
-        if not resumed:
+        if resumed:
+            changed = self.run.note_resumed_config(cfg, lrn.env_steps, str(lrn.device))
+            self.run.log("resumed", env_steps=lrn.env_steps, changed=changed)
+        else:
             self.run.clear()
             self.run.write_config(cfg, str(lrn.device))
             bc_losses = self._pretrain()

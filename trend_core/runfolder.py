@@ -30,6 +30,17 @@ def config_sections(doc: dict, model: type) -> dict:
     return {k: v for k, v in migrate_stored(doc).items() if k in model.model_fields}
 
 
+def _changed_keys(old: dict, new: dict, prefix: str = "") -> list[str]:
+    out: list[str] = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _changed_keys(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}")
+    return out
+
+
 class RunFolder:
     """``cfg`` (the run's TrendConfig) picks the metrics sinks (``train.sinks``); without it the
     default ones. Every metric of a process goes through :meth:`log` (and :meth:`video`)."""
@@ -48,7 +59,7 @@ class RunFolder:
     def clear(self) -> None:
         """Start over: remove metrics and checkpoints of an earlier run in this folder."""
         self.metrics.clear()
-        for p in self.ckpt_dir.glob("ckpt_*.pt"):
+        for p in [*self.ckpt_dir.glob("ckpt_*.pt"), *self.path.glob("config.before_*.json")]:
             p.unlink(missing_ok=True)
 
     def write_config(self, cfg, device: str | None = None) -> None:
@@ -60,6 +71,22 @@ class RunFolder:
         device = device or str(resolve_device(cfg.train.device))  # "auto" says nothing afterwards
         doc = {**cfg.model_dump(mode="json"), "provenance": provenance(device)}
         write_json_atomic(self.path / "config.json", doc, indent=2)
+
+    def note_resumed_config(self, cfg, env_steps: int, device: str | None = None) -> list[str]:
+        """On a resume: the settings (dotted keys) that differ from the stored config.json. Where any
+        do, the old file is kept as ``config.before_<env_steps>.json`` and config.json is rewritten,
+        so the folder always names the settings its latest steps ran with."""
+        path = self.path / "config.json"
+        try:
+            old = config_sections(json.loads(path.read_text()), type(cfg))
+        except (FileNotFoundError, json.JSONDecodeError):
+            old = {}
+        changed = sorted(_changed_keys(old, cfg.model_dump(mode="json")))
+        if changed:
+            if path.exists():
+                os.replace(path, self.path / f"config.before_{env_steps}.json")
+            self.write_config(cfg, device)
+        return changed
 
     def log(self, kind: str, **fields: Any) -> None:
         self.metrics.log(kind, fields)
