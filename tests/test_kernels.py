@@ -116,3 +116,34 @@ def test_without_a_working_cxx_compiler_sac_runs_eagerly_and_says_so(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[-3:] == ["eager", "eager", "True"]  # the fallback is the eager run, bit for bit
     assert "running SAC's critic loss eagerly" in out.stderr
+
+
+_WEIGHTS_DIGEST = textwrap.dedent("""
+    import hashlib, sys
+    import torch
+    import trend_core.kernels as kernels
+    if sys.argv[1] == "unpatched":
+        kernels._let_gcc_vectorise_loops = lambda: None
+    from tests.test_kernels import _sac_after_updates
+    sac, _ = _sac_after_updates(True)
+    assert sac._actor_loss_fn.state == "compiled"
+    h = hashlib.sha256()
+    for p in [*sac.actor.parameters(), *sac.critic.parameters()]:
+        h.update(p.detach().numpy().tobytes())
+    from torch._inductor import cpp_builder
+    flags = cpp_builder._get_optimization_cflags("g++")[0]
+    print(h.hexdigest(), "fno-tree-loop-vectorize" in flags)
+""")
+
+
+def test_letting_gcc_vectorise_inductors_loops_changes_no_result(tmp_path):
+    out = {}
+    for mode in ("patched", "unpatched"):
+        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / mode), TORCHINDUCTOR_FX_GRAPH_CACHE="0",
+                   PYTHONPATH=str(ROOT))
+        run = subprocess.run([sys.executable, "-c", _WEIGHTS_DIGEST, mode], cwd=ROOT, env=env, capture_output=True,
+                             text=True, timeout=600)
+        assert run.returncode == 0, run.stderr[-2000:]
+        out[mode] = run.stdout.split()[-2:]
+    assert out["patched"][1] == "False" and out["unpatched"][1] == "True"  # the flag is gone only when patched
+    assert out["patched"][0] == out["unpatched"][0]  # and the weights are the same, bit for bit

@@ -30,6 +30,29 @@ def adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
+def _let_gcc_vectorise_loops() -> None:
+    """Inductor compiles its CPU kernels with gcc's ``-fno-tree-loop-vectorize`` (its own code is
+    vectorised by hand), but ATen's mask-to-bool store, which it emits for every ReLU mask that a
+    backward pass saves, is a scalar loop that relies on gcc vectorising it: a (2, 282, 256) mask took
+    3.0 ms that way against 0.23 ms without the flag, on this machine. Dropping the flag changes no
+    result (no floating-point reduction is vectorised without -fassociative-math). Inductor's
+    internals, so patched defensively: where they differ, nothing changes."""
+    try:
+        from torch._inductor import cpp_builder
+    except ImportError:
+        return
+    orig = getattr(cpp_builder, "_get_optimization_cflags", None)
+    if orig is None or getattr(orig, "_trend_patched", False):
+        return
+
+    def cflags(*args, **kwargs):
+        flags, ldflags = orig(*args, **kwargs)
+        return [f for f in flags if f != "fno-tree-loop-vectorize"], ldflags
+
+    cflags._trend_patched = True  # type: ignore[attr-defined]
+    cpp_builder._get_optimization_cflags = cflags
+
+
 class MaybeCompiled:
     """``fn`` compiled (``dynamic``: torch.compile's; None compiles for the first shapes and
     generalises at the first recompile; ``batch_dynamic``: the tensors' leading dimensions are
@@ -49,6 +72,7 @@ class MaybeCompiled:
         self.state = "pending" if enabled else "eager"
 
     def _self_test(self, args: tuple) -> None:
+        _let_gcc_vectorise_loops()
         try:
             compiled = torch.compile(self.fn, dynamic=self.dynamic, options=self.options)
             with torch.random.fork_rng(devices=[]):
