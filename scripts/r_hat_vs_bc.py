@@ -76,14 +76,10 @@ def rollouts(lrn: TrendLearner, actor, env, episodes: int, per_episode: bool = F
 def continued(lrn: TrendLearner, cfg: TrendConfig, epochs: int, sets: list[str]) -> tuple[RewardEnsemble, dict]:
     """The run's own reward models after one more round on its labels, with ``sets`` applied."""
     import copy
-    import json as _json
 
-    doc = cfg.model_dump()
-    for s in sets:
-        key, value = s.split("=", 1)
-        section, name = key.split(".", 1)
-        doc[section][name] = _json.loads(value) if value not in ("true", "false") else value == "true"
-    new = TrendConfig.model_validate(doc)
+    from trend_core.config import _merge, parse_overrides
+
+    new = TrendConfig.model_validate(_merge(cfg.model_dump(), parse_overrides(sets)))
     ensemble = copy.deepcopy(lrn.ensemble)
     trainer = RewardTrainer(ensemble, new.reward.model_copy(update={"epochs": epochs}), new.selection,
                             torch.device("cpu"), cfg.train.seed)
