@@ -12,7 +12,12 @@ identical; policy actions cost the simulator more contacts than random ones woul
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `trend actor` runs (the policy floor's numpy calls)
+
 import argparse
+import contextlib
 import io
 import json
 import socket
@@ -31,28 +36,47 @@ from services.bus.session import Inbox, open_session
 from services.config import BusConfig
 from trend_core.config import SACConfig
 from trend_core.envs import MetaWorldEnv
-from trend_core.sac import Actor
+from trend_core.sac import Actor, NumpyPolicy
 
 
-def bare_loop(task: str, seed: int, per_env: list[list[np.ndarray]]) -> float:
-    """Env i (seed + 7919 i, as the actor seeds it) replays the actions env i took, the envs
-    interleaved step by step as the actor steps them (same physics work, same cache behaviour)."""
+def bare_loop(task: str, seed: int, per_env: list[list[np.ndarray]], policy=None) -> tuple[float, float]:
+    """Steps/s and CPU seconds a step. Env i (seed + 7919 i, as the actor seeds it) replays the
+    actions env i took, the envs interleaved step by step as the actor steps them (same physics
+    work, same cache behaviour).
+    With ``policy`` (a NumpyPolicy) the loop also makes the actor's batched policy call every step
+    and discards its answer: the floor for any actor that acts with this network."""
     envs = [MetaWorldEnv(task, seed=seed + 7919 * i) for i in range(len(per_env))]
-    for env in envs:
-        env.reset()
-    t = time.perf_counter()
+    obs = np.stack([env.reset() for env in envs])
+    t, c = time.perf_counter(), time.process_time()
     steps = 0
     for k in range(max(len(a) for a in per_env)):
+        if policy is not None:
+            policy.sample(obs)
         for env, actions in zip(envs, per_env, strict=True):
             if k < len(actions):
                 _, _, _, done = env.step(actions[k])
                 steps += 1
                 if done:
                     env.reset()
-    return steps / (time.perf_counter() - t)
+    return steps / (time.perf_counter() - t), (time.process_time() - c) / steps
 
 
-def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, int, list[list[np.ndarray]]]:
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a live process, all its threads (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def policy_state() -> dict:
+    """The weights the benchmark publishes (a fresh actor network, seeded)."""
+    torch.manual_seed(0)
+    cfg = SACConfig()
+    return Actor(39, 4, cfg.hidden, cfg.layers, cfg.log_std_min, cfg.log_std_max).state_dict()
+
+
+def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, float, int, list[list[np.ndarray]]]:
+    """Steps/s at the receiver, the actor process's CPU seconds a step (between its first and last
+    segment, so start-up is not counted), the steps and the actions each env took."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -61,10 +85,8 @@ def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, int, lis
     session = open_session(BusConfig(listen=[ep]))
     drops = DropCounter()
     inbox = Inbox(session, keys.segments, drops)
-    cfg = SACConfig()
-    actor = Actor(39, 4, cfg.hidden, cfg.layers, cfg.log_std_min, cfg.log_std_max)
     buf = io.BytesIO()
-    torch.save(actor.state_dict(), buf)
+    torch.save(policy_state(), buf)
     snap = pb.PolicySnapshot(run="bench", version=1, env_steps=0, weights=buf.getvalue(), task=task).SerializeToString()
     queryable = session.declare_queryable(keys.policy, lambda q: q.reply(keys.policy, snap))
     grant = pb.Control(run="bench", granted_steps={"a0": 10**12}, incarnation=1).SerializeToString()
@@ -75,6 +97,7 @@ def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, int, lis
                "TREND_ACTOR__NUM_ENVS": str(num_envs)}
         proc = spawn_cli(["actor", "-c", str(conf), "--episodes", str(episodes)], env=env)
         times, steps, segs = [], 0, []
+        cpu: list[tuple[int, float]] = []  # (steps received, actor CPU seconds) at each batch
         deadline = time.time() + 600
         last_grant = 0.0
         while proc.poll() is None and time.time() < deadline:
@@ -89,6 +112,9 @@ def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, int, lis
                 times.append(time.perf_counter())
                 steps += seg.actions.shape[0]
                 segs.append(seg)
+            if batch:
+                with contextlib.suppress(OSError, IndexError, ValueError):  # it just exited
+                    cpu.append((steps, cpu_seconds(proc.pid)))
         for _, payload in inbox.drain():
             times.append(time.perf_counter())
             seg = pb.Segment()
@@ -99,12 +125,14 @@ def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, int, lis
     session.close()
     first_seg_steps = 50
     rate = (steps - first_seg_steps) / (times[-1] - times[0])
+    (s0, c0), (s1, c1) = cpu[0], cpu[-1]
+    cpu_per_step = (c1 - c0) / max(s1 - s0, 1)
     segs.sort(key=lambda m: m.seq)
     # With unlimited credit the envs run in lockstep: env i plays episodes i, i + n, i + 2n, ...
     per_env: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
     for m in segs:
         per_env[m.episode % num_envs].extend(np.frombuffer(m.actions.data, "<f4").reshape(-1, 4))
-    return rate, steps, per_env
+    return rate, cpu_per_step, steps, per_env
 
 
 def main() -> None:
@@ -118,16 +146,30 @@ def main() -> None:
     episodes = (2 if args.quick else args.episodes) * args.num_envs
     from services.config import actor_seed_offset
 
-    rates, bases = [], []
+    cfg = SACConfig()
+    policy = NumpyPolicy(policy_state(), cfg.log_std_min, cfg.log_std_max)
+    rates, bases, floors, cpu_ratios = [], [], [], []
     for _ in range(1 if args.quick else args.repeats):  # interleaved: machine drift hits both alike
-        rate, steps, per_env = actor_rate(args.task, episodes, args.num_envs)
+        rate, cpu_actor, steps, per_env = actor_rate(args.task, episodes, args.num_envs)
+        seed = actor_seed_offset("a0", 0)  # the actor's seed (train.seed 0)
+        base, cpu_bare = bare_loop(args.task, seed, per_env)
+        floors.append(bare_loop(args.task, seed, per_env, policy)[0])
         rates.append(rate)
-        bases.append(bare_loop(args.task, actor_seed_offset("a0", 0), per_env))  # the actor's seed (train.seed 0)
-    rate, base = float(np.median(rates)), float(np.median(bases))
+        bases.append(base)
+        cpu_ratios.append(cpu_bare / cpu_actor)
+    rate, base, floor = float(np.median(rates)), float(np.median(bases)), float(np.median(floors))
+    cpu_ratio = float(np.median(cpu_ratios))
+    # The CPU-time ratio (bare loop's CPU a step / the actor process's, all its threads) is a second
+    # view that other load on the machine hardly moves; the wall-clock ratio is the figure.
     print(f"bare simulator loop: {base:.0f} steps/s; actor service ({args.num_envs} envs, one batched policy "
-          f"call a step): {rate:.0f} steps/s ({steps} steps published, physics recorded)")
+          f"call a step): {rate:.0f} steps/s ({steps} steps published, physics recorded); "
+          f"CPU a step: ratio {cpu_ratio:.2f}; bare loop + the same policy calls: {floor:.0f} steps/s "
+          f"({floor / base:.2f} of bare: acting with the network, before any bookkeeping)")
     emit({"bench": "actor", "task": args.task, "bare_steps_per_s": base, "actor_steps_per_s": rate,
-          "steps": steps, "repeats": len(rates), "num_envs": args.num_envs, "ratio": rate / base})
+          "steps": steps, "repeats": len(rates), "num_envs": args.num_envs, "ratio": rate / base,
+          "ratios": [r / b for r, b in zip(rates, bases, strict=True)], "cpu_ratio": cpu_ratio,
+          "bare_with_policy_steps_per_s": floor, "policy_floor_ratio": floor / base,
+          "ratio_to_policy_floor": rate / floor})
 
 
 if __name__ == "__main__":

@@ -76,6 +76,10 @@ def cmd_learner(args: argparse.Namespace) -> int:
 
 
 def cmd_actor(args: argparse.Namespace) -> int:
+    # One BLAS thread, before numpy loads OpenBLAS: the actor's policy call is a few rows through
+    # 256-wide layers, where a second BLAS thread only spins against the simulator and its peers
+    # (as torch, the actor uses one thread). An operator's own setting wins.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from services.actor.service import ActorService
     from services.config import resolve_actor_id
 

@@ -67,3 +67,33 @@ def test_frames_are_upright():
     # The corner camera looks down on the table: the bright table fills the lower half, the dark
     # background the upper half. Upside-down frames invert that.
     assert frame[32:].mean() > frame[:32].mean()
+
+@pytest.mark.parametrize("task", ["hammer-v3", "drawer-open-v3"])
+def test_recorded_segment_physics_equals_the_live_state_field_by_field(task):
+    # The recorder keeps each step's state with one mj_getState call; split back, every step must
+    # be exactly what the live simulator held, across segment boundaries and a new episode.
+    from trend_core.segments import SegmentRecorder
+
+    env = MetaWorldEnv(task, seed=5, episode_length=12)
+    rng = np.random.default_rng(1)
+    rec = SegmentRecorder(5)
+    for _episode in range(2):
+        obs = env.reset()
+        rec.start(obs, env)
+        live, done, t = [env.capture()], False, 0
+        while not done:
+            a = rng.uniform(-1, 1, 4).astype(np.float32)
+            obs, r, s, done = env.step(a)
+            t += 1
+            rec.record(a, obs, r, s, env)
+            live.append(env.capture())
+            if rec.full or done:
+                seg = rec.emit("a0", 0, 0)
+                for i, step in enumerate(live):
+                    for f in ("qpos", "qvel", "mocap_pos", "mocap_quat"):
+                        np.testing.assert_array_equal(getattr(seg.physics, f)[i], getattr(step, f))
+                np.testing.assert_array_equal(seg.physics.body_pos, env.placement().body_pos)
+                rec.start(obs, env, t0=t)
+                live = [env.capture()]
+    # emitted arrays are the segment's own, not views of the recorder's reused buffers
+    assert seg.physics.qpos.base is None and seg.physics.mocap_quat.flags.owndata

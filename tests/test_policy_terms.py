@@ -90,6 +90,12 @@ def test_numpy_policy_used_by_actors_matches_the_torch_actor():
     np.testing.assert_allclose(npol._forward(obs)[1], log_std.numpy(), atol=1e-5)
     a = npol.sample(obs)
     assert a.shape == (5, 4) and np.abs(a).max() <= 1.0
+    # the in-place sampler draws exactly what the plain formula gives with the same generator
+    ref, again = NumpyPolicy(actor.state_dict(), -5, 2, seed=3), NumpyPolicy(actor.state_dict(), -5, 2, seed=3)
+    for rows in (obs, obs[0]):
+        m, ls = ref._forward(rows)
+        expect = np.tanh(m + np.exp(ls) * ref.rng.standard_normal(m.shape, dtype=np.float32))
+        np.testing.assert_array_equal(again.sample(rows), expect)
 
 
 def _bc_distance_after_updates(q_scale: float, q_normalize: bool) -> float:

@@ -49,6 +49,15 @@ class MetaWorldEnv:
         self.max_steps = int(self.env.max_path_length)
         self._first_reset = True
         self.t = 0
+        import mujoco  # after ensure_gl_backend: mujoco picks its GL backend at import
+
+        # What a segment keeps of the state each step, in mj_getState's order: one C call per step.
+        self._state_spec = (mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL
+                            | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
+        self._get_state = mujoco.mj_getState
+        m = self.env.model
+        self.state_layout = (m.nq, m.nv, m.nmocap)
+        self.state_size = int(mujoco.mj_stateSize(m, self._state_spec))
 
     @property
     def model(self):
@@ -78,6 +87,11 @@ class MetaWorldEnv:
         d = self.env.data
         return PhysicsStep(d.qpos.copy(), d.qvel.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
 
+    def capture_into(self, row: np.ndarray) -> None:
+        """This step's qpos, qvel, mocap_pos and mocap_quat side by side into ``row`` (float64,
+        ``state_size`` long; :func:`split_state` takes them apart)."""
+        self._get_state(self.env.model, self.env.data, row, self._state_spec)
+
     def placement(self) -> Placement:
         """The episode's randomised object/goal placement (constant within an episode)."""
         m = self.env.model
@@ -106,6 +120,15 @@ class PhysicsStep:
     qvel: np.ndarray
     mocap_pos: np.ndarray
     mocap_quat: np.ndarray
+
+
+def split_state(states: np.ndarray, layout: tuple[int, int, int]) -> PhysicsStep:
+    """Rows written by :meth:`MetaWorldEnv.capture_into` (steps, state_size), as copies per field."""
+    nq, nv, nm = layout
+    n = len(states)
+    a, b, c = nq, nq + nv, nq + nv + 3 * nm
+    return PhysicsStep(states[:, :a].copy(), states[:, a:b].copy(), states[:, b:c].reshape(n, nm, 3).copy(),
+                       states[:, c:].reshape(n, nm, 4).copy())
 
 
 @dataclass

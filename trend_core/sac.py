@@ -312,7 +312,7 @@ class NumpyPolicy:
         self.rng = np.random.default_rng(seed)
 
     def _forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        out = self._forward_rows(np.asarray(obs, np.float32))
+        out = self._forward_rows(np.asarray(obs, np.float32)).copy()
         half = out.shape[-1] // 2
         mu, log_std = out[..., :half], out[..., half:]  # slicing: np.split costs ~5 us a call
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (np.tanh(log_std) + 1)
@@ -320,7 +320,8 @@ class NumpyPolicy:
 
     def _forward_rows(self, x: np.ndarray) -> np.ndarray:
         """One observation (obs_dim,) or a few (k, obs_dim), into buffers kept per row count: no
-        allocation per layer (the actor's hot path; a batch is one row per env it steps)."""
+        allocation per layer (the actor's hot path; a batch is one row per env it steps). Returns
+        the last buffer itself: callers copy it or only read it before the next call."""
         if not hasattr(self, "_bufs"):
             self._bufs: dict[tuple[int, ...], list[np.ndarray]] = {}
         lead = x.shape[:-1]
@@ -333,11 +334,25 @@ class NumpyPolicy:
             if buf is not bufs[-1]:
                 np.maximum(buf, 0.0, out=buf)
             x = buf
-        return x.copy()
+        return x
 
     def mean_action(self, obs: np.ndarray) -> np.ndarray:
-        return np.tanh(self._forward(obs)[0])
+        out = self._forward_rows(np.asarray(obs, np.float32))
+        return np.tanh(out[..., : out.shape[-1] // 2])
 
     def sample(self, obs: np.ndarray) -> np.ndarray:
-        mu, log_std = self._forward(obs)
-        return np.tanh(mu + np.exp(log_std) * self.rng.standard_normal(mu.shape, dtype=np.float32))
+        """tanh(mu + exp(log_std) * noise), computed in place in the forward pass's own buffer
+        (the same operations in the same order as :meth:`_forward`, so the same bits; every
+        temporary on a few-row array costs a microsecond or two of the actor's step)."""
+        out = self._forward_rows(np.asarray(obs, np.float32))
+        half = out.shape[-1] // 2
+        mu, std = out[..., :half], out[..., half:]
+        np.tanh(std, out=std)
+        std += 1
+        std *= 0.5 * (self.log_std_max - self.log_std_min)
+        std += self.log_std_min
+        np.exp(std, out=std)
+        noise = self.rng.standard_normal(mu.shape, dtype=np.float32)
+        noise *= std
+        noise += mu
+        return np.tanh(noise, out=noise)

@@ -45,55 +45,53 @@ class Segment:
 class SegmentRecorder:
     """Cuts an episode into segments of H steps while the actor steps the env.
 
-    Steps are written into arrays preallocated for one segment (and physics straight from the
-    simulator's state into them), so a step costs a few row copies and ``emit`` one copy per array:
-    the actor's per-step bookkeeping is what stands between it and the bare simulator's speed."""
+    Steps are written into arrays preallocated for one segment, and the physics state with one
+    ``mj_getState`` call into one row (qpos, qvel, mocap_pos, mocap_quat side by side), so a step
+    costs a few row copies and ``emit`` one copy per array: the actor's per-step bookkeeping is what
+    stands between it and the bare simulator's speed (``bench/actor.py``)."""
 
     def __init__(self, seg_len: int, record_physics: bool = True):
         self.seg_len = seg_len
         self.record_physics = record_physics
         self.n = 0
         self.t0 = 0
-        self._bufs: dict[str, np.ndarray] | None = None
-        self._phys: dict[str, np.ndarray] | None = None
+        self._obs: np.ndarray | None = None
+        self._actions: np.ndarray | None = None
+        self._state: np.ndarray | None = None  # (H+1, nq + nv + 3 nmocap + 4 nmocap) float64
+        self._with_physics = False
         self.placement = None
 
     def _allocate(self, obs: np.ndarray, env) -> None:
         h = self.seg_len
-        self._bufs = {"obs": np.empty((h + 1, len(obs)), np.float32), "actions": None,
-                      "rewards": np.empty(h, np.float32), "successes": np.empty(h, bool)}
+        self._obs = np.empty((h + 1, len(obs)), np.float32)
+        self._rewards = np.empty(h, np.float32)
+        self._successes = np.empty(h, bool)
         if self.record_physics and env is not None:
-            d = env.data
-            self._phys = {k: np.empty((h + 1, *np.shape(getattr(d, k))), np.float64)
-                          for k in ("qpos", "qvel", "mocap_pos", "mocap_quat")}
-
-    def _capture(self, env, row: int) -> None:
-        d = env.data
-        for k, buf in self._phys.items():
-            buf[row] = getattr(d, k)
+            self._layout = env.state_layout
+            self._state = np.empty((h + 1, env.state_size), np.float64)
 
     def start(self, obs: np.ndarray, env=None, t0: int = 0) -> None:
-        if self._bufs is None:
+        if self._obs is None:
             self._allocate(obs, env)
         self.n = 0
         self.t0 = t0
-        self._bufs["obs"][0] = obs
-        self._with_physics = self.record_physics and env is not None and self._phys is not None
+        self._obs[0] = obs
+        self._with_physics = env is not None and self._state is not None
         if self._with_physics:
-            self._capture(env, 0)
+            env.capture_into(self._state[0])
             self.placement = env.placement()
 
     def record(self, action: np.ndarray, next_obs: np.ndarray, reward: float, success: bool,
                env=None) -> None:
-        b, t = self._bufs, self.n
-        if b["actions"] is None:
-            b["actions"] = np.empty((self.seg_len, np.shape(action)[-1]), np.float32)
-        b["actions"][t] = action
-        b["rewards"][t] = reward
-        b["successes"][t] = success
-        b["obs"][t + 1] = next_obs
+        t = self.n
+        if self._actions is None:
+            self._actions = np.empty((self.seg_len, np.shape(action)[-1]), np.float32)
+        self._actions[t] = action
+        self._rewards[t] = reward
+        self._successes[t] = success
+        self._obs[t + 1] = next_obs
         if self._with_physics and env is not None:
-            self._capture(env, t + 1)
+            env.capture_into(self._state[t + 1])
         self.n = t + 1
 
     @property
@@ -104,15 +102,16 @@ class SegmentRecorder:
         return self.n
 
     def emit(self, actor: str, episode: int, policy_version: int) -> Segment:
-        n, b = self.n, self._bufs
+        n = self.n
         phys = None
         if self._with_physics:
-            p = self._phys
-            phys = SegmentPhysics(qpos=p["qpos"][: n + 1].copy(), qvel=p["qvel"][: n + 1].copy(),
-                                  mocap_pos=p["mocap_pos"][: n + 1].copy(), mocap_quat=p["mocap_quat"][: n + 1].copy(),
+            from trend_core.envs import split_state  # envs imports gymnasium: only where physics is kept
+
+            st = split_state(self._state[: n + 1], self._layout)
+            phys = SegmentPhysics(qpos=st.qpos, qvel=st.qvel, mocap_pos=st.mocap_pos, mocap_quat=st.mocap_quat,
                                   body_pos=self.placement.body_pos, site_pos=self.placement.site_pos)
         return Segment(
-            obs=b["obs"][: n + 1].copy(), actions=b["actions"][:n].copy(), rewards=b["rewards"][:n].copy(),
-            successes=b["successes"][:n].copy(), terminals=np.zeros(n, bool),
+            obs=self._obs[: n + 1].copy(), actions=self._actions[:n].copy(), rewards=self._rewards[:n].copy(),
+            successes=self._successes[:n].copy(), terminals=np.zeros(n, bool),
             actor=actor, episode=episode, t0=self.t0, policy_version=policy_version, physics=phys,
         )
