@@ -30,7 +30,7 @@ import torch
 from _common import emit, spawn_cli
 
 from services.bus import trend_pb2 as pb
-from services.bus.codec import DropCounter
+from services.bus.codec import DropCounter, decode_segment
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import BusConfig
@@ -110,7 +110,7 @@ def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, float, i
                 seg = pb.Segment()
                 seg.ParseFromString(payload)
                 times.append(time.perf_counter())
-                steps += seg.actions.shape[0]
+                steps += seg.steps.length
                 segs.append(seg)
             if batch:
                 with contextlib.suppress(OSError, IndexError, ValueError):  # it just exited
@@ -119,7 +119,7 @@ def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, float, i
             times.append(time.perf_counter())
             seg = pb.Segment()
             seg.ParseFromString(payload)
-            steps += seg.actions.shape[0]
+            steps += seg.steps.length
             segs.append(seg)
     queryable.undeclare()
     session.close()
@@ -131,7 +131,7 @@ def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, float, i
     # With unlimited credit the envs run in lockstep: env i plays episodes i, i + n, i + 2n, ...
     per_env: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
     for m in segs:
-        per_env[m.episode % num_envs].extend(np.frombuffer(m.actions.data, "<f4").reshape(-1, 4))
+        per_env[m.episode % num_envs].extend(decode_segment(m, "bench", physics=False).actions)
     return rate, cpu_per_step, steps, per_env
 
 

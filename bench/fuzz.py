@@ -74,12 +74,13 @@ TYPES = ("segment", "eval", "label", "query", "policy", "control")
 
 
 # ---- valid messages -----------------------------------------------------------------------------
-def templates(cfg) -> dict[str, bytes]:
+def templates(cfg) -> tuple[dict[str, bytes], dict[str, bytes]]:
+    """A valid message of each type, and the two query segments in earlier senders' layout."""
     import numpy as np
     import torch
 
     from services.bus import trend_pb2 as pb
-    from services.bus.codec import encode_segment
+    from services.bus.codec import encode_segment, encode_segment_arrays
     from trend_core.envs import MetaWorldEnv
     from trend_core.sac import Actor as PolicyNet
     from trend_core.segments import SegmentRecorder
@@ -104,6 +105,8 @@ def templates(cfg) -> dict[str, bytes]:
     net = PolicyNet(OBS_DIM, ACT_DIM, sc.hidden, sc.layers, sc.log_std_min, sc.log_std_max)
     buf = io.BytesIO()
     torch.save(net.state_dict(), buf)
+    legacy = {side: encode_segment_arrays(s, RUN, TASK, seq=1).SerializeToString()
+              for side, s in zip(("seg0", "seg1"), segs, strict=True)}
     return {
         "segment": seg.SerializeToString(),
         "eval": pb.EvalReport(run=RUN, actor="fuzz", policy_version=1, policy_env_steps=100, episode_return=3.5,
@@ -114,7 +117,7 @@ def templates(cfg) -> dict[str, bytes]:
         "policy": pb.PolicySnapshot(run=RUN, version=1, env_steps=0, weights=buf.getvalue(),
                                     task=TASK).SerializeToString(),
         "control": pb.Control(run=RUN, granted_steps={"actor-0": 500}, incarnation=1).SerializeToString(),
-    }
+    }, legacy
 
 
 # ---- mutations ------------------------------------------------------------------------------------
@@ -135,49 +138,68 @@ BYTE_MUTATIONS: dict[str, Callable[[random.Random, bytes], bytes]] = {
 }
 
 
-def _arrays(msg) -> list:
-    """Every Array field of a Segment (physics included)."""
-    p = msg.physics
-    return [msg.obs, msg.actions, msg.rewards, msg.successes, msg.terminals, p.qpos, p.qvel, p.mocap_pos,
-            p.mocap_quat, p.body_pos, p.site_pos]
+def _blocks(msg) -> list[tuple[str, str]]:
+    """A Segment's packed blocks as (sub-message, field), physics included."""
+    return [("steps", "f32"), ("steps", "flags"), ("physics", "f64")]
 
 
-def _mutate_segment(rng: random.Random, m, kind: str) -> None:
+SIZE_FIELDS = [("steps", "length"), ("steps", "obs_dim"), ("steps", "act_dim"), ("physics", "nq"), ("physics", "nv"),
+               ("physics", "nmocap"), ("physics", "nbody"), ("physics", "nsite")]
+
+
+def _mutate_segment(rng: random.Random, m, kind: str, legacy_template: bytes) -> None:
     import numpy as np
 
-    arr = rng.choice(_arrays(m))
+    sub, field = rng.choice(_blocks(m))
+    holder = getattr(m, sub)
     if kind == "wrong_run":
         m.run = "other-run"
     elif kind == "wrong_task":
         m.task = "hammer-v3"
     elif kind == "no_actor":
         m.actor = ""
-    elif kind == "wrong_dtype":
-        arr.dtype = rng.choice(["<f2", ">f4", "O", "<U4", "", "<c8", "<f8" if arr.dtype == "<f4" else "<f4"])
-    elif kind == "huge_shape":
-        arr.shape[:] = rng.choice([[2**31, 2**31], [2**32 - 1] * 3, [0, 2**32 - 1, 2**32 - 1], [10**9]])
-    elif kind == "shape_mismatch":
-        if arr.shape:
-            arr.shape[0] += rng.choice([-1, 1])
+    elif kind == "wrong_size":  # a block some bytes short or long of what its sizes say
+        data, k = getattr(holder, field), rng.randint(1, 9)
+        setattr(holder, field, data[:-k] if rng.random() < 0.5 else data + rng.randbytes(k))
+    elif kind == "huge_sizes":
+        sm, sf = rng.choice(SIZE_FIELDS)
+        setattr(getattr(m, sm), sf, rng.choice([2**31, 2**32 - 1, 10**9]))
+    elif kind == "size_mismatch":
+        sm, sf = rng.choice(SIZE_FIELDS)
+        h = getattr(m, sm)
+        setattr(h, sf, max(0, getattr(h, sf) + rng.choice([-1, 1])))
     elif kind in ("nan", "inf"):
-        floats = [a for a in _arrays(m) if a.dtype in ("<f4", "<f8") and a.data]
-        a = rng.choice(floats)
-        v = np.frombuffer(a.data, dtype=np.dtype(a.dtype)).copy()
+        sub, field = rng.choice([("steps", "f32"), ("physics", "f64")])
+        holder, dt = getattr(m, sub), ("<f4" if field == "f32" else "<f8")
+        v = np.frombuffer(getattr(holder, field), dtype=dt).copy()
         v[rng.randrange(v.size)] = math.nan if kind == "nan" else rng.choice([math.inf, -math.inf])
-        a.data = v.tobytes()
+        setattr(holder, field, v.tobytes())
     elif kind == "actions_out_of_range":
-        v = np.frombuffer(m.actions.data, dtype="<f4").copy()
-        v[rng.randrange(v.size)] = rng.choice([5.0, -3.0, 1e30])
-        m.actions.data = v.tobytes()
+        st = m.steps
+        v = np.frombuffer(st.f32, dtype="<f4").copy()
+        first = (st.length + 1) * st.obs_dim  # actions follow obs in the block
+        v[first + rng.randrange(st.length * st.act_dim)] = rng.choice([5.0, -3.0, 1e30])
+        st.f32 = v.tobytes()
+    elif kind == "bad_flag":
+        b = bytearray(m.steps.flags)
+        b[rng.randrange(len(b))] = rng.randint(2, 255)
+        m.steps.flags = bytes(b)
     elif kind == "too_long":
         m.seq = 2**63
+    elif kind in ("legacy_layout", "legacy_wrong_dtype"):  # earlier senders' one-Array-per-field layout
+        m.Clear()
+        m.ParseFromString(legacy_template)
+        if kind == "legacy_wrong_dtype":
+            p = m.physics
+            arr = rng.choice([m.obs, m.actions, m.rewards, m.successes, m.terminals, p.qpos, p.qvel, p.body_pos])
+            arr.dtype = rng.choice(["<f2", ">f4", "O", "<U4", "", "<c8", "<f8" if arr.dtype == "<f4" else "<f4"])
 
 
-SEGMENT_KINDS = ["wrong_run", "wrong_task", "no_actor", "wrong_dtype", "huge_shape", "shape_mismatch", "nan", "inf",
-                 "actions_out_of_range", "too_long"]
+SEGMENT_KINDS = ["wrong_run", "wrong_task", "no_actor", "wrong_size", "huge_sizes", "size_mismatch", "nan", "inf",
+                 "actions_out_of_range", "bad_flag", "too_long", "legacy_layout", "legacy_wrong_dtype"]
 
 
-def structured(rng: random.Random, kind: str, payload: bytes) -> tuple[str, bytes]:
+def structured(rng: random.Random, kind: str, payload: bytes, legacy: dict[str, bytes]) -> tuple[str, bytes]:
     from services.bus import trend_pb2 as pb
 
     cls = {"segment": pb.Segment, "eval": pb.EvalReport, "label": pb.PreferenceLabel, "query": pb.PreferenceQuery,
@@ -186,7 +208,7 @@ def structured(rng: random.Random, kind: str, payload: bytes) -> tuple[str, byte
     m.ParseFromString(payload)
     if kind == "segment":
         how = rng.choice(SEGMENT_KINDS)
-        _mutate_segment(rng, m, how)
+        _mutate_segment(rng, m, how, legacy["seg0"])
     elif kind == "query":
         how = rng.choice(SEGMENT_KINDS + ["query_wrong_run", "huge_id"])
         if how == "query_wrong_run":
@@ -194,7 +216,8 @@ def structured(rng: random.Random, kind: str, payload: bytes) -> tuple[str, byte
         elif how == "huge_id":
             m.id = 2**64 - 1
         else:
-            _mutate_segment(rng, rng.choice([m.seg0, m.seg1]), how)
+            side = rng.choice(["seg0", "seg1"])
+            _mutate_segment(rng, getattr(m, side), how, legacy[side])
     elif kind == "eval":
         how = rng.choice(["wrong_run", "nan", "inf", "huge_steps"])
         if how == "wrong_run":
@@ -418,7 +441,7 @@ def main() -> int:
         received_before = dict(read_status(learner_status).get("received", {}))
         reasons_before = reasons(read_status(learner_status), read_status(labeller_status))
         rng = random.Random(args.seed)
-        base = templates(cfg)
+        base, legacy = templates(cfg)
         sent, valid, how_counts, predicted, skipped = Counter(), Counter(), Counter(), Counter(), 0
         put_keys = {"segment": lambda i: keys.segment("fuzz"), "eval": lambda i: keys.eval("fuzz"),
                     "label": keys.label, "query": keys.query, "policy": lambda i: keys.policy,
@@ -429,7 +452,7 @@ def main() -> int:
                     how = rng.choice(sorted(BYTE_MUTATIONS))
                     payload = BYTE_MUTATIONS[how](rng, base[kind])
                 else:
-                    how, payload = structured(rng, kind, base[kind])
+                    how, payload = structured(rng, kind, base[kind], legacy)
                 if kind == "control" and is_stop(payload):
                     skipped += 1
                     continue

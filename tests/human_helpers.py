@@ -14,7 +14,7 @@ import numpy as np
 import zenoh
 
 from services.bus import trend_pb2 as pb
-from services.bus.codec import encode_segment
+from services.bus.codec import decode_segment, encode_segment
 from services.bus.keys import Keys
 from services.bus.session import open_session
 from services.config import BusConfig
@@ -150,8 +150,8 @@ class ReferenceClips:
 
 
 def true_returns(query: pb.PreferenceQuery) -> tuple[float, float]:
-    return (float(np.frombuffer(query.seg0.rewards.data, "<f4").sum()),
-            float(np.frombuffer(query.seg1.rewards.data, "<f4").sum()))
+    return (float(decode_segment(query.seg0, query.seg0.run).rewards.sum()),
+            float(decode_segment(query.seg1, query.seg1.run).rewards.sum()))
 
 
 class LabellerProcess:

@@ -131,11 +131,77 @@ def test_counts_beyond_two_to_the_53_are_damaged_messages():
 def test_opaque_physics_is_still_checked_on_arrival():
     seg = _real_segment()
     m = encode_segment(seg, "r", "hammer-v3")
-    qvel = seg.physics.qvel.copy()
-    qvel[0, 0] = np.inf
-    m.physics.qvel.data = qvel.astype("<f8").tobytes()
+    f64 = np.frombuffer(m.physics.f64, "<f8").copy()
+    f64[seg.physics.qpos.size] = np.inf  # qvel's first value: qvel follows qpos in the block
+    m.physics.f64 = f64.tobytes()
     with pytest.raises(BadMessage, match="non_finite"):
         decode_segment(m, "r", physics=False)
-    m.physics.qvel.shape[0] = 3  # the wrong number of steps
-    with pytest.raises(BadMessage):
+    m.physics.nv += 1  # sizes that do not match the block
+    with pytest.raises(BadMessage) as e:
         decode_segment(m, "r", physics=False)
+    assert e.value.reason == "bad_size"
+
+
+def test_segments_in_the_earlier_one_array_per_field_layout_still_decode():
+    # Old label stores, old checkpoints' forwarded physics and older actors hold this layout.
+    from services.bus.codec import encode_segment_arrays
+
+    seg = _real_segment()
+    old = parse(pb.Segment, encode_segment_arrays(seg, "r", "hammer-v3", seq=2).SerializeToString())
+    assert not old.HasField("steps") and old.HasField("actions")
+    back = decode_segment(old, "r", 39, 4, 10, task="hammer-v3")
+    for f in ("obs", "actions", "rewards", "successes", "terminals"):
+        np.testing.assert_array_equal(getattr(back, f), getattr(seg, f))
+    for f in ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos"):
+        np.testing.assert_array_equal(getattr(back.physics, f), getattr(seg.physics, f))
+    # forwarded unread by the learner, the old physics still reaches a labeller that can render it
+    light = decode_segment(old, "r", physics=False)
+    fwd = parse(pb.Segment, encode_segment(light, "r", "hammer-v3").SerializeToString())
+    np.testing.assert_array_equal(decode_segment(fwd, "r").physics.qpos, seg.physics.qpos)
+    old.physics.qvel.dtype = "<f4"
+    with pytest.raises(BadMessage) as e:
+        decode_segment(old, "r", physics=False)
+    assert e.value.reason == "bad_dtype"
+
+
+def _poke(block: bytes, at: int, value: int) -> bytes:
+    b = bytearray(block)
+    b[at] = value
+    return bytes(b)
+
+
+@pytest.mark.parametrize("mutate,reason", [
+    (lambda m: setattr(m.steps, "f32", m.steps.f32[:-4]), "bad_size"),
+    (lambda m: setattr(m.steps, "length", 9), "bad_shape"),  # 10 steps expected
+    (lambda m: setattr(m.steps, "obs_dim", 38), "bad_shape"),
+    (lambda m: setattr(m.steps, "length", 2**32 - 1), "bad_shape"),
+    (lambda m: setattr(m.steps, "flags", _poke(m.steps.flags, 3, 2)), "bad_value"),
+    (lambda m: setattr(m.steps, "flags", m.steps.flags + b"\x00"), "bad_size"),
+    (lambda m: m.ClearField("steps"), "missing_field"),
+    (lambda m: setattr(m.physics, "nbody", 2**31), "too_large"),
+    (lambda m: setattr(m.physics, "nq", 0), "bad_shape"),
+])
+def test_bad_packed_segments_are_rejected_with_a_reason(mutate, reason):
+    m = encode_segment(_real_segment(), "r", "hammer-v3")
+    mutate(m)
+    with pytest.raises(BadMessage) as e:
+        decode_segment(parse(pb.Segment, m.SerializeToString()), "r", 39, 4, 10)
+    assert e.value.reason == reason
+
+
+def test_decoded_arrays_are_writable_copies_independent_of_the_message():
+    m = encode_segment(_real_segment(), "r", "hammer-v3")
+    seg = decode_segment(m, "r")
+    seg.obs[0, 0] = 123.0
+    seg.physics.qpos[0, 0] = 5.0
+    again = decode_segment(m, "r")
+    assert again.obs[0, 0] != 123.0 and again.physics.qpos[0, 0] != 5.0
+
+
+def test_a_stored_segments_true_return_reads_either_layout():
+    from services.bus.codec import encode_segment_arrays, true_return
+
+    seg = _real_segment()
+    for m in (encode_segment(seg, "r", "hammer-v3"), encode_segment_arrays(seg, "r", "hammer-v3")):
+        back = parse(pb.Segment, m.SerializeToString())
+        assert true_return(back) == pytest.approx(float(seg.rewards.sum()), rel=1e-6)

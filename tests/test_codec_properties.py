@@ -105,21 +105,19 @@ def test_every_well_formed_segment_round_trips_exactly(seg):
             assert np.array_equal(getattr(out.physics, name), getattr(seg.physics, name)), name
 
 
-FLOAT_FIELDS = ["obs", "actions", "rewards", "physics.qpos", "physics.qvel", "physics.body_pos"]
+FLOAT_BLOCKS = [("steps", "f32", "<f4"), ("physics", "f64", "<f8")]  # every float the segment carries
 
 
 @SETTINGS
-@given(segments(physics=True), st.sampled_from(FLOAT_FIELDS), st.sampled_from([math.nan, math.inf, -math.inf]),
+@given(segments(physics=True), st.sampled_from(FLOAT_BLOCKS), st.sampled_from([math.nan, math.inf, -math.inf]),
        st.integers(0, 10_000))
-def test_a_non_finite_value_anywhere_is_refused(seg, field, bad, where):
+def test_a_non_finite_value_anywhere_is_refused(seg, block, bad, where):
     m = _wire(seg)
-    holder = m.physics if field.startswith("physics.") else m
-    arr_msg = getattr(holder, field.split(".")[-1])
-    a = np.frombuffer(arr_msg.data, dtype=np.dtype(arr_msg.dtype)).copy()
-    if a.size == 0:
-        return  # e.g. no bodies: nothing to poison
+    sub, field, dtype = block
+    holder = getattr(m, sub)
+    a = np.frombuffer(getattr(holder, field), dtype=dtype).copy()
     a[where % a.size] = bad
-    arr_msg.data = a.tobytes()
+    setattr(holder, field, a.tobytes())
     with pytest.raises(BadMessage) as e:
         decode_segment(parse(pb.Segment, m.SerializeToString()), RUN)
     assert e.value.reason == "non_finite"

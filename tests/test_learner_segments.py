@@ -3,6 +3,7 @@ of a batch taken off the inbox leaves the rest of the batch for the next pass, i
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 
 import numpy as np
@@ -81,10 +82,10 @@ def test_a_segment_whose_physics_is_not_finite_is_dropped_at_the_learner(tmp_pat
         rec.record(a, obs, r, s, env)
     seg = rec.emit("actor-0", 0, 0)
     good = encode_segment(seg, cfg.run, cfg.env.task, seq=0)
-    bad = encode_segment(seg, cfg.run, cfg.env.task, seq=1)
     qpos = seg.physics.qpos.copy()
     qpos[3, 0] = np.nan
-    bad.physics.qpos.data = qpos.astype("<f8").tobytes()
+    bad = encode_segment(dataclasses.replace(seg, physics=dataclasses.replace(seg.physics, qpos=qpos)), cfg.run,
+                         cfg.env.task, seq=1)
     svc = LearnerService(cfg, tmp_path / "run")
     svc._open()
     actor = open_session(BusConfig(connect=[endpoint]))

@@ -168,8 +168,8 @@ def test_garbage_wrong_shapes_and_nan_on_the_segment_key_are_counted_and_dropped
     wait_for(lambda: status(la.run_dir).get("env_steps", 0) > 0, 60, "the run to start")
     keys = Keys("t")
 
-    def seg(obs_rows=21, nan=False, act=0.0):
-        obs = np.zeros((obs_rows, 39), np.float32)
+    def seg(obs_rows=21, obs_cols=39, nan=False, act=0.0):
+        obs = np.zeros((obs_rows, obs_cols), np.float32)
         if nan:
             obs[3, 3] = np.nan
         return Segment(obs=obs, actions=np.full((20, 4), act, np.float32), rewards=np.zeros(20, np.float32),
@@ -180,13 +180,14 @@ def test_garbage_wrong_shapes_and_nan_on_the_segment_key_are_counted_and_dropped
         wait_for(lambda: list(s.liveliness().get(keys.alive_all, timeout=1.0)), 20, "the bus")
         key = keys.segment("evil")
         bad = [b"\xff\x00garbage" * 10, encode_segment(seg(obs_rows=7), "t", "button-press-v3").SerializeToString(),
+               encode_segment(seg(obs_cols=38), "t", "button-press-v3").SerializeToString(),
                encode_segment(seg(nan=True), "t", "button-press-v3").SerializeToString(),
                encode_segment(seg(act=3.0), "t", "button-press-v3").SerializeToString(),
                encode_segment(seg(), "other-run", "button-press-v3").SerializeToString(),
                encode_segment(seg(), "t", "hammer-v3").SerializeToString()]
         m = pb.Segment()
         m.CopyFrom(encode_segment(seg(), "t", "button-press-v3"))
-        m.obs.data = m.obs.data[:-4]  # truncated array
+        m.steps.f32 = m.steps.f32[:-4]  # truncated block
         bad.append(m.SerializeToString())
         for payload in bad:
             s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)

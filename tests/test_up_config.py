@@ -49,7 +49,7 @@ def test_trend_up_set_keys_take_effect_in_learner_labeller_and_actor(tmp_path):
     for payload, _ in rows:
         q = pb.PreferenceQuery()
         q.ParseFromString(payload)
-        assert not q.seg0.HasField("physics") or not q.seg0.physics.qpos.data
+        assert not q.seg0.HasField("physics") or not q.seg0.physics.f64
 
     # the resolved config in the run folder, and each process's own record of what it ran with
     resolved = json.loads((run / "config.resolved.json").read_text())

@@ -139,6 +139,8 @@ class SAC:
         # fully dynamic kernels, the feature sizes too, ran ~10% slower); each self-test runs on the
         # first update's own batch (its gradients are cleared before the update's backward).
         opts = {"fallback_random": True}
+        if torch.device(device).type == "cuda":  # replay each loss graph as one CUDA graph: no per-kernel launches
+            opts["triton.cudagraphs"] = True  # (what mode="reduce-overhead" sets; not measured here)
         self._critic_loss_fn = MaybeCompiled(self._critic_loss, cfg.compile, None,
                                              "SAC's critic loss", options=opts, dynamic=None,
                                              batch_dynamic=True)

@@ -112,16 +112,27 @@ def decode_array(msg: pb.Array, name: str, dtype: str | None = None, shape: tupl
 
 
 # ---- segments -------------------------------------------------------------------------------
+# A segment travels as one float32 block (obs, actions, rewards), one byte per flag (successes,
+# terminals) and one float64 block of physics, each laid out by a few sizes: a receiver checks it
+# with one length check and one finiteness reduction per block, where one Array per field cost a
+# dozen Python-level checks per segment (the receiver's share of bench/transport.py).
+_F4, _F8, _U1 = np.dtype("<f4"), np.dtype("<f8"), np.dtype("u1")
+
+
+def _block(a: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    return np.asarray(a).astype(dtype, copy=False).reshape(-1)
+
+
 def encode_segment(seg: Segment, run: str, task: str, seq: int = 0, episode_end: bool = False,
                    out: pb.Segment | None = None) -> pb.Segment:
     m = out if out is not None else pb.Segment()
     m.run, m.actor, m.episode, m.t0 = run, seg.actor, seg.episode, seg.t0
     m.policy_version, m.task, m.seq, m.episode_end = seg.policy_version, task, seq, episode_end
-    encode_array(seg.obs.astype(np.float32, copy=False), m.obs)
-    encode_array(seg.actions.astype(np.float32, copy=False), m.actions)
-    encode_array(seg.rewards.astype(np.float32, copy=False), m.rewards)
-    encode_array(seg.successes.astype(bool, copy=False), m.successes)
-    encode_array(seg.terminals.astype(bool, copy=False), m.terminals)
+    obs, acts = seg.obs, seg.actions
+    st = m.steps
+    st.length, st.obs_dim, st.act_dim = len(acts), obs.shape[-1], acts.shape[-1]
+    st.f32 = np.concatenate((_block(obs, _F4), _block(acts, _F4), _block(seg.rewards, _F4))).tobytes()
+    st.flags = np.concatenate((_block(seg.successes, _U1), _block(seg.terminals, _U1))).tobytes()
     if isinstance(seg.physics, RawPhysics):
         raw = seg.physics.payload
         if isinstance(raw, bytes):
@@ -129,9 +140,35 @@ def encode_segment(seg: Segment, run: str, task: str, seq: int = 0, episode_end:
         else:
             m.physics.CopyFrom(raw)
     elif seg.physics is not None:
-        p = seg.physics
-        for field in ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos"):
-            encode_array(np.asarray(getattr(p, field), np.float64), getattr(m.physics, field))
+        encode_physics(seg.physics, m.physics)
+    return m
+
+
+def encode_physics(p: SegmentPhysics, out: pb.Physics) -> pb.Physics:
+    qpos, qvel = np.asarray(p.qpos), np.asarray(p.qvel)
+    out.nq, out.nv, out.nmocap = qpos.shape[-1], qvel.shape[-1], np.shape(p.mocap_pos)[-2]
+    out.nbody, out.nsite = len(p.body_pos), len(p.site_pos)
+    out.f64 = np.concatenate([_block(getattr(p, f), _F8) for f in PHYSICS_FIELDS]).tobytes()
+    return out
+
+
+PHYSICS_FIELDS = ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos")
+
+
+def encode_segment_arrays(seg: Segment, run: str, task: str, seq: int = 0, episode_end: bool = False) -> pb.Segment:
+    """The layout earlier senders wrote (one Array per field): no sender writes it any more; the
+    tests and the fuzzer use it to prove that receivers still read it (old label stores, old
+    checkpoints' forwarded physics, actors of an older release)."""
+    m = pb.Segment(run=run, actor=seg.actor, episode=seg.episode, t0=seg.t0, policy_version=seg.policy_version,
+                   task=task, seq=seq, episode_end=episode_end)
+    encode_array(seg.obs.astype(np.float32, copy=False), m.obs)
+    encode_array(seg.actions.astype(np.float32, copy=False), m.actions)
+    encode_array(seg.rewards.astype(np.float32, copy=False), m.rewards)
+    encode_array(seg.successes.astype(bool, copy=False), m.successes)
+    encode_array(seg.terminals.astype(bool, copy=False), m.terminals)
+    if seg.physics is not None and not isinstance(seg.physics, RawPhysics):
+        for f in PHYSICS_FIELDS:
+            encode_array(np.asarray(getattr(seg.physics, f), np.float64), getattr(m.physics, f))
     return m
 
 
@@ -147,6 +184,27 @@ class RawPhysics:
         return (RawPhysics, (p if isinstance(p, bytes) else p.SerializeToString(),))
 
 
+def _sized(data: bytes, n_values: int, dtype: np.dtype, name: str) -> np.ndarray:
+    """``data`` as a read-only view of exactly ``n_values`` values, or BadMessage."""
+    nbytes = n_values * dtype.itemsize
+    if nbytes > MAX_ARRAY_BYTES:
+        raise BadMessage("too_large", f"{name}: {nbytes} bytes")
+    if len(data) != nbytes:
+        raise BadMessage("bad_size", f"{name}: {len(data)} bytes for {n_values} values of {dtype.str}")
+    return np.frombuffer(data, dtype)
+
+
+def _finite(block: np.ndarray, name: str) -> None:
+    # One reduction: a NaN or inf anywhere (or a sum overflowing float64) makes the sum non-finite.
+    if block.size and not math.isfinite(np.add.reduce(block, dtype=np.float64)):
+        raise BadMessage("non_finite", name)
+
+
+def _expect(got: int, want: int | None, name: str) -> None:
+    if want is not None and got != want:
+        raise BadMessage("bad_shape", f"{name}: {got}, expected {want}")
+
+
 def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim: int | None = None,
                    seg_len: int | None = None, task: str | None = None, physics: bool = True) -> Segment:
     if m.run != run:
@@ -155,6 +213,60 @@ def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim:
         raise BadMessage("wrong_task", f"{m.task!r}")
     if not m.actor:
         raise BadMessage("missing_field", "actor")
+    if m.HasField("steps"):
+        obs, acts, rewards, succ, term = _decode_steps(m.steps, obs_dim, act_dim, seg_len)
+    elif m.HasField("actions"):
+        obs, acts, rewards, succ, term = _decode_step_arrays(m, obs_dim, act_dim, seg_len)
+    else:
+        raise BadMessage("missing_field", "steps")
+    h = len(acts)
+    if acts.size and np.abs(acts).max() > 1.0 + 1e-6:  # finite already: one reduction for both bounds
+        raise BadMessage("out_of_range", "actions outside [-1, 1]")
+    phys = None
+    if m.HasField("physics"):
+        # Checked here either way, so a segment whose physics the labeller could not render is
+        # dropped where it arrives (and counted) instead of spoiling a query later.
+        if physics:
+            phys = decode_physics(m.physics, h)
+        else:  # the learner never renders: checked, then forwarded as received
+            check_physics(m.physics, h)
+            phys = RawPhysics(m.physics)
+    return Segment(obs=obs, actions=acts, rewards=rewards, successes=succ, terminals=term, actor=m.actor,
+                   episode=int(m.episode), t0=int(m.t0), policy_version=int(m.policy_version), physics=phys)
+
+
+def _decode_steps(st: pb.Steps, obs_dim: int | None, act_dim: int | None, seg_len: int | None):
+    h, od, ad = st.length, st.obs_dim, st.act_dim
+    if h == 0:
+        raise BadMessage("bad_shape", "empty segment")
+    _expect(h, seg_len, "segment length")
+    _expect(od, obs_dim, "obs_dim")
+    _expect(ad, act_dim, "act_dim")
+    n_obs, n_act = (h + 1) * od, h * ad
+    f = _sized(st.f32, n_obs + n_act + h, _F4, "steps.f32")
+    _finite(f, "steps.f32")
+    flags = _sized(st.flags, 2 * h, _U1, "steps.flags")
+    if flags.max() > 1:
+        raise BadMessage("bad_value", "steps.flags: not 0 or 1")
+    flags = flags.view(bool)
+    f = f.copy()  # writable, independent of the message; the views below share this one copy
+    return (f[:n_obs].reshape(h + 1, od), f[n_obs:n_obs + n_act].reshape(h, ad), f[n_obs + n_act:],
+            flags[:h].copy(), flags[h:].copy())
+
+
+def true_return(m: pb.Segment) -> float:
+    """The sum of a stored (already validated) segment's ground-truth rewards, in either layout,
+    without decoding the rest."""
+    if m.HasField("steps"):
+        h = m.steps.length
+        rewards = np.frombuffer(m.steps.f32, _F4)[-h:] if h else np.zeros(0, _F4)
+    else:
+        rewards = np.frombuffer(m.rewards.data, _F4)
+    return float(rewards.sum())
+
+
+def _decode_step_arrays(m: pb.Segment, obs_dim: int | None, act_dim: int | None, seg_len: int | None):
+    """Earlier senders' layout: one Array per field."""
     acts = decode_array(m.actions, "actions", "<f4", (seg_len, act_dim))
     h = acts.shape[0]
     if h == 0:
@@ -163,23 +275,53 @@ def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim:
     rewards = decode_array(m.rewards, "rewards", "<f4", (h,))
     succ = decode_array(m.successes, "successes", "|b1", (h,))
     term = decode_array(m.terminals, "terminals", "|b1", (h,))
-    if acts.size and (acts.max() > 1.0 + 1e-6 or acts.min() < -1.0 - 1e-6):
-        raise BadMessage("out_of_range", "actions outside [-1, 1]")
-    phys = None
-    if m.HasField("physics"):
-        # Checked here either way, so a segment whose physics the labeller could not render is
-        # dropped where it arrives (and counted) instead of spoiling a query later.
-        if physics:
-            phys = decode_physics(m.physics, h)
-        else:  # the learner never renders: checked on views, then forwarded as received
-            decode_physics(m.physics, h, copy=False)
-            phys = RawPhysics(m.physics)
-    return Segment(obs=obs, actions=acts, rewards=rewards, successes=succ, terminals=term, actor=m.actor,
-                   episode=int(m.episode), t0=int(m.t0), policy_version=int(m.policy_version), physics=phys)
+    return obs, acts, rewards, succ, term
+
+
+def _physics_block(p: pb.Physics, h: int) -> tuple[np.ndarray, tuple[int, ...]]:
+    """The packed physics block as a checked read-only view, and its fields' value counts."""
+    nq, nv, nm, nb, ns = p.nq, p.nv, p.nmocap, p.nbody, p.nsite
+    if nq == 0 or nv == 0:
+        raise BadMessage("bad_shape", f"physics: nq {nq}, nv {nv}")
+    s = h + 1
+    sizes = (s * nq, s * nv, s * nm * 3, s * nm * 4, nb * 3, ns * 3)
+    f = _sized(p.f64, sum(sizes), _F8, "physics.f64")
+    _finite(f, "physics.f64")
+    return f, sizes
+
+
+def _packed(p: pb.Physics) -> bool:
+    return bool(p.nq or p.f64) or not p.HasField("qpos")
+
+
+def check_physics(p: pb.Physics, h: int) -> None:
+    """What :func:`decode_physics` checks, without building the arrays (the learner forwards physics)."""
+    if _packed(p):
+        _physics_block(p, h)
+    else:
+        _decode_physics_arrays(p, h, copy=False)
 
 
 def decode_physics(p: pb.Physics, h: int, copy: bool = True) -> SegmentPhysics:
-    """A segment's MuJoCo state (h + 1 steps), every array checked for dtype, shape and finiteness."""
+    """A segment's MuJoCo state (h + 1 steps), checked for size, shape and finiteness."""
+    if not _packed(p):
+        return _decode_physics_arrays(p, h, copy)
+    f, sizes = _physics_block(p, h)
+    if copy:
+        f = f.copy()  # writable, independent of the message; the fields are views of this one copy
+    s, nq, nv, nm, nb, ns = h + 1, p.nq, p.nv, p.nmocap, p.nbody, p.nsite
+    a = sizes[0]
+    b = a + sizes[1]
+    c = b + sizes[2]
+    d = c + sizes[3]
+    e = d + sizes[4]
+    return SegmentPhysics(qpos=f[:a].reshape(s, nq), qvel=f[a:b].reshape(s, nv), mocap_pos=f[b:c].reshape(s, nm, 3),
+                          mocap_quat=f[c:d].reshape(s, nm, 4), body_pos=f[d:e].reshape(nb, 3),
+                          site_pos=f[e:].reshape(ns, 3))
+
+
+def _decode_physics_arrays(p: pb.Physics, h: int, copy: bool) -> SegmentPhysics:
+    """Earlier senders' layout: one Array per field."""
     return SegmentPhysics(
         qpos=decode_array(p.qpos, "qpos", "<f8", (h + 1, None), copy=copy),
         qvel=decode_array(p.qvel, "qvel", "<f8", (h + 1, None), copy=copy),

@@ -17,35 +17,62 @@ class Array(_message.Message):
     def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class Physics(_message.Message):
-    __slots__ = ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos")
+    __slots__ = ("nq", "nv", "nmocap", "nbody", "nsite", "f64", "qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos")
+    NQ_FIELD_NUMBER: _ClassVar[int]
+    NV_FIELD_NUMBER: _ClassVar[int]
+    NMOCAP_FIELD_NUMBER: _ClassVar[int]
+    NBODY_FIELD_NUMBER: _ClassVar[int]
+    NSITE_FIELD_NUMBER: _ClassVar[int]
+    F64_FIELD_NUMBER: _ClassVar[int]
     QPOS_FIELD_NUMBER: _ClassVar[int]
     QVEL_FIELD_NUMBER: _ClassVar[int]
     MOCAP_POS_FIELD_NUMBER: _ClassVar[int]
     MOCAP_QUAT_FIELD_NUMBER: _ClassVar[int]
     BODY_POS_FIELD_NUMBER: _ClassVar[int]
     SITE_POS_FIELD_NUMBER: _ClassVar[int]
+    nq: int
+    nv: int
+    nmocap: int
+    nbody: int
+    nsite: int
+    f64: bytes
     qpos: Array
     qvel: Array
     mocap_pos: Array
     mocap_quat: Array
     body_pos: Array
     site_pos: Array
-    def __init__(self, qpos: _Optional[_Union[Array, _Mapping]] = ..., qvel: _Optional[_Union[Array, _Mapping]] = ..., mocap_pos: _Optional[_Union[Array, _Mapping]] = ..., mocap_quat: _Optional[_Union[Array, _Mapping]] = ..., body_pos: _Optional[_Union[Array, _Mapping]] = ..., site_pos: _Optional[_Union[Array, _Mapping]] = ...) -> None: ...
+    def __init__(self, nq: _Optional[int] = ..., nv: _Optional[int] = ..., nmocap: _Optional[int] = ..., nbody: _Optional[int] = ..., nsite: _Optional[int] = ..., f64: _Optional[bytes] = ..., qpos: _Optional[_Union[Array, _Mapping]] = ..., qvel: _Optional[_Union[Array, _Mapping]] = ..., mocap_pos: _Optional[_Union[Array, _Mapping]] = ..., mocap_quat: _Optional[_Union[Array, _Mapping]] = ..., body_pos: _Optional[_Union[Array, _Mapping]] = ..., site_pos: _Optional[_Union[Array, _Mapping]] = ...) -> None: ...
+
+class Steps(_message.Message):
+    __slots__ = ("length", "obs_dim", "act_dim", "f32", "flags")
+    LENGTH_FIELD_NUMBER: _ClassVar[int]
+    OBS_DIM_FIELD_NUMBER: _ClassVar[int]
+    ACT_DIM_FIELD_NUMBER: _ClassVar[int]
+    F32_FIELD_NUMBER: _ClassVar[int]
+    FLAGS_FIELD_NUMBER: _ClassVar[int]
+    length: int
+    obs_dim: int
+    act_dim: int
+    f32: bytes
+    flags: bytes
+    def __init__(self, length: _Optional[int] = ..., obs_dim: _Optional[int] = ..., act_dim: _Optional[int] = ..., f32: _Optional[bytes] = ..., flags: _Optional[bytes] = ...) -> None: ...
 
 class Segment(_message.Message):
-    __slots__ = ("run", "actor", "episode", "t0", "policy_version", "task", "obs", "actions", "rewards", "successes", "terminals", "physics", "episode_end", "seq")
+    __slots__ = ("run", "actor", "episode", "t0", "policy_version", "task", "steps", "physics", "obs", "actions", "rewards", "successes", "terminals", "episode_end", "seq")
     RUN_FIELD_NUMBER: _ClassVar[int]
     ACTOR_FIELD_NUMBER: _ClassVar[int]
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     T0_FIELD_NUMBER: _ClassVar[int]
     POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
     TASK_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    PHYSICS_FIELD_NUMBER: _ClassVar[int]
     OBS_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     REWARDS_FIELD_NUMBER: _ClassVar[int]
     SUCCESSES_FIELD_NUMBER: _ClassVar[int]
     TERMINALS_FIELD_NUMBER: _ClassVar[int]
-    PHYSICS_FIELD_NUMBER: _ClassVar[int]
     EPISODE_END_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
     run: str
@@ -54,15 +81,16 @@ class Segment(_message.Message):
     t0: int
     policy_version: int
     task: str
+    steps: Steps
+    physics: Physics
     obs: Array
     actions: Array
     rewards: Array
     successes: Array
     terminals: Array
-    physics: Physics
     episode_end: bool
     seq: int
-    def __init__(self, run: _Optional[str] = ..., actor: _Optional[str] = ..., episode: _Optional[int] = ..., t0: _Optional[int] = ..., policy_version: _Optional[int] = ..., task: _Optional[str] = ..., obs: _Optional[_Union[Array, _Mapping]] = ..., actions: _Optional[_Union[Array, _Mapping]] = ..., rewards: _Optional[_Union[Array, _Mapping]] = ..., successes: _Optional[_Union[Array, _Mapping]] = ..., terminals: _Optional[_Union[Array, _Mapping]] = ..., physics: _Optional[_Union[Physics, _Mapping]] = ..., episode_end: bool = ..., seq: _Optional[int] = ...) -> None: ...
+    def __init__(self, run: _Optional[str] = ..., actor: _Optional[str] = ..., episode: _Optional[int] = ..., t0: _Optional[int] = ..., policy_version: _Optional[int] = ..., task: _Optional[str] = ..., steps: _Optional[_Union[Steps, _Mapping]] = ..., physics: _Optional[_Union[Physics, _Mapping]] = ..., obs: _Optional[_Union[Array, _Mapping]] = ..., actions: _Optional[_Union[Array, _Mapping]] = ..., rewards: _Optional[_Union[Array, _Mapping]] = ..., successes: _Optional[_Union[Array, _Mapping]] = ..., terminals: _Optional[_Union[Array, _Mapping]] = ..., episode_end: bool = ..., seq: _Optional[int] = ...) -> None: ...
 
 class PolicySnapshot(_message.Message):
     __slots__ = ("run", "version", "env_steps", "weights", "task", "incarnation")

@@ -21,8 +21,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from services.bus import trend_pb2 as pb
-from services.bus.codec import encode_array
+from services.bus.codec import decode_segment, encode_segment
 from services.labeller.store import LabelStore
+from trend_core.segments import Segment, SegmentPhysics
 
 FORMAT, VERSION = "trend-labels", 1
 Choice = pb.PreferenceLabel.Choice
@@ -33,7 +34,7 @@ def _array(value_type: pa.DataType) -> pa.DataType:
     return pa.struct([("shape", pa.list_(pa.int32())), ("values", pa.list_(value_type))])
 
 
-# field -> (arrow value type, numpy dtype string of the protobuf Array)
+# field -> (arrow value type, numpy dtype of the array)
 SEGMENT_ARRAYS = {"obs": (pa.float32(), "<f4"), "actions": (pa.float32(), "<f4"), "rewards": (pa.float32(), "<f4"),
                   "successes": (pa.bool_(), "|b1"), "terminals": (pa.bool_(), "|b1")}
 PHYSICS = ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos")  # float64 each
@@ -68,38 +69,32 @@ COLUMNS = {
 
 
 # ---- protobuf <-> arrow rows -------------------------------------------------------------------
-def _arr_out(m: pb.Array, dtype: str) -> dict:
-    if m.dtype != dtype:
-        raise ValueError(f"array of dtype {m.dtype!r}, expected {dtype!r}")
-    return {"shape": list(m.shape), "values": np.frombuffer(m.data, dtype).tolist()}
+# Rows hold one {shape, values} struct per array whatever layout the stored message has (packed, or
+# an earlier sender's one Array per field); imports are written packed, as senders write today.
+def _arr_out(a: np.ndarray) -> dict:
+    return {"shape": list(a.shape), "values": a.reshape(-1).tolist()}
 
 
-def _arr_in(d: dict, dtype: str, out: pb.Array) -> None:
-    encode_array(np.asarray(d["values"], dtype=dtype).reshape(d["shape"]), out)
+def _arr_in(d: dict, dtype: str) -> np.ndarray:
+    return np.asarray(d["values"], dtype=dtype).reshape(d["shape"])
 
 
 def segment_row(m: pb.Segment) -> dict:
     row: dict[str, Any] = {f: getattr(m, f) for f in ("actor", "episode", "t0", "policy_version", "task",
                                                        "episode_end", "seq")}
-    for f, (_, dt) in SEGMENT_ARRAYS.items():
-        row[f] = _arr_out(getattr(m, f), dt) if m.HasField(f) else None
-    row["physics"] = ({f: _arr_out(getattr(m.physics, f), "<f8") if m.physics.HasField(f) else None for f in PHYSICS}
-                      if m.HasField("physics") else None)
+    seg = decode_segment(m, m.run)  # stored queries passed this check on arrival
+    for f in SEGMENT_ARRAYS:
+        row[f] = _arr_out(getattr(seg, f))
+    row["physics"] = {f: _arr_out(getattr(seg.physics, f)) for f in PHYSICS} if seg.physics is not None else None
     return row
 
 
 def segment_msg(row: dict, run: str, out: pb.Segment) -> None:
-    out.run = run
-    for f in ("actor", "episode", "t0", "policy_version", "task", "episode_end", "seq"):
-        setattr(out, f, row[f])
-    for f, (_, dt) in SEGMENT_ARRAYS.items():
-        if row[f] is not None:
-            _arr_in(row[f], dt, getattr(out, f))
-    if row["physics"] is not None:
-        out.physics.SetInParent()
-        for f in PHYSICS:
-            if row["physics"][f] is not None:
-                _arr_in(row["physics"][f], "<f8", getattr(out.physics, f))
+    phys = row["physics"]
+    seg = Segment(**{f: _arr_in(row[f], dt) for f, (_, dt) in SEGMENT_ARRAYS.items()},
+                  actor=row["actor"], episode=row["episode"], t0=row["t0"], policy_version=row["policy_version"],
+                  physics=SegmentPhysics(**{f: _arr_in(phys[f], "<f8") for f in PHYSICS}) if phys else None)
+    encode_segment(seg, run, row["task"], seq=row["seq"], episode_end=row["episode_end"], out=out)
 
 
 # ---- export ------------------------------------------------------------------------------------

@@ -15,9 +15,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from services.bus import trend_pb2 as pb
+from services.bus.codec import true_return
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS queries (
@@ -68,8 +67,7 @@ def true_preference(payload: bytes) -> float | None:
     """1.0 if sigma_1 has the larger ground-truth return in a stored query, 0.0 if sigma_0, None on a tie."""
     q = pb.PreferenceQuery()
     q.ParseFromString(payload)
-    r0 = float(np.frombuffer(q.seg0.rewards.data, "<f4").sum())
-    r1 = float(np.frombuffer(q.seg1.rewards.data, "<f4").sum())
+    r0, r1 = true_return(q.seg0), true_return(q.seg1)
     return None if r0 == r1 else float(r1 > r0)
 
 
