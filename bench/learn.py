@@ -71,17 +71,28 @@ PROTOCOLS = {
     "oracle-calib": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4],
                      "seeds": [0, 1, 2, 3, 4], "methods": ["oracle"], "steps": 100_000, "parallel": 2,
                      "final_episodes": 100, "set": CALIB},
-    # The oracle-calibrated CPU protocol (README): the calibrated budget; a first round of 400 queries
-    # when the 5k BC-policy seed steps are done, then 400 every 10k steps (4,000 labels; PEBBLE/RIME's
-    # Meta-World budgets are 10k-20k), 20 epochs a round with a 5-epoch keep-rate warm-up (so the
-    # keep-rate reaches gamma); the paper's BC term. Every method gets the same settings; the levers
-    # beyond the paper are measured as --set variants (README). Q-filtered BC failed here: after BC
-    # pretraining the policy's mean action sits at the critic's local maximum, so the filter dropped
-    # every demo row (with or without the demos in the critic's batch) and success fell to 0%.
+    # The oracle-calibrated CPU protocol (README): 100k env steps; the first 5k act with the BC
+    # policy, then 100 queries every 2.5k steps (3,900 labels in 39 rounds; PEBBLE/RIME's Meta-World
+    # budgets are 10k-20k) into reward models carried across rounds, 10 epochs a round, the keep-rate
+    # warm-up over the run's first 5 epochs. Beyond the paper, for every method alike (each measured,
+    # README): LayerNorm critics (RLPD); a frozen copy of the BC policy as a prior whose weight falls
+    # from 1 to a floor of 0.1 over the first 30k steps; TD3+BC's scale-free Q term, divided by Q's
+    # spread over the batch (bc.q_scale=std: a Bradley-Terry reward's free offset moves mean |Q|, not
+    # its spread). Q-filtered BC failed here: after BC pretraining the policy's mean action sits at the
+    # critic's local maximum, so the filter dropped every demo row and success fell to 0%.
     "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2, 3, 4],
-            "methods": ["trend", "pebble", "oracle", "bc"], "steps": 100_000, "parallel": 2, "final_episodes": 100,
-            "set": [*CALIB, "query.interval_steps=10000", "query.per_round=400", "query.budget=4000",
-                    "reward.epochs=20", "selection.keep_rate_warmup_epochs=5"]},
+            "methods": ["trend", "pebble", "oracle", "bc", "rime"], "steps": 100_000, "parallel": 2,
+            "final_episodes": 100,
+            "set": [*CALIB, "query.interval_steps=2500", "query.per_round=100", "query.budget=4000",
+                    "reward.epochs=10", "selection.keep_rate_warmup_epochs=5", "reward.reinit_each_round=false",
+                    "sac.critic_layernorm=true", "bc.prior_weight=1", "bc.prior_weight_end=0.1",
+                    "bc.prior_decay_steps=30000", "bc.q_normalize=true", "bc.q_scale=std"]},
+    # The protocol before it (20 epochs, 400 queries every 10k, fresh models, the paper's BC term).
+    "cpu-e20": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+                "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc"], "steps": 100_000,
+                "parallel": 2, "final_episodes": 100,
+                "set": [*CALIB, "query.interval_steps=10000", "query.per_round=400", "query.budget=4000",
+                        "reward.epochs=20", "selection.keep_rate_warmup_epochs=5"]},
     # The paper's settings as far as it states them (PEBBLE's otherwise): 1M steps, batch 512, fp32,
     # 100 queries every 5k steps; all three tasks and noise levels, five seeds.
     "gpu": {"config": "configs/button-press.toml", "tasks": list(PAPER_TASKS),
