@@ -62,13 +62,13 @@ PROTOCOLS = {
     # 2-core CPU, the earlier protocol: Button-Press, eps 0.4, 1 demo, 20k env steps. The first 5k act
     # with the BC policy, then 200 queries every 2.5k steps (1,200 labels). SAC's initial temperature
     # 0.01 instead of PEBBLE's 0.1; fresh reward models every round with co-teaching's keep-rate
-    # warm-up. Batch 256 with bf16 autocast (configs/quickstart.toml); two runs at a time, one thread each.
-    "cpu-20k": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2],
+    # warm-up. Batch 256 with bf16 autocast (configs/protocol-base.toml); two runs at a time, one thread each.
+    "cpu-20k": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2],
                 "methods": ["trend", "pebble", "bc"], "steps": 20_000, "parallel": 2, "final_episodes": 100,
                 "set": CPU_20K},
     # Calibrating the budget: SAC + BC on the true reward with cpu-20k's SAC/BC settings, 100k steps,
     # every 10k-step checkpoint kept and re-evaluated on 100 episodes (oracle_budget in the report).
-    "oracle-calib": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+    "oracle-calib": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
                      "seeds": [0, 1, 2, 3, 4], "methods": ["oracle"], "steps": 100_000, "parallel": 2,
                      "final_episodes": 100, "set": CALIB},
     # The oracle-calibrated CPU protocol (README): 100k env steps; the first 5k act with the BC
@@ -80,15 +80,15 @@ PROTOCOLS = {
     # spread over the batch (bc.q_scale=std: a Bradley-Terry reward's free offset moves mean |Q|, not
     # its spread). Q-filtered BC failed here: after BC pretraining the policy's mean action sits at the
     # critic's local maximum, so the filter dropped every demo row and success fell to 0%.
-    "cpu": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0, 1, 2, 3, 4],
-            "methods": ["trend", "pebble", "oracle", "bc", "rime"], "steps": 100_000, "parallel": 2,
-            "final_episodes": 100,
+    "cpu": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+            "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"], "steps": 100_000,
+            "parallel": 2, "final_episodes": 100,
             "set": [*CALIB, "query.interval_steps=2500", "query.per_round=100", "query.budget=4000",
                     "reward.epochs=10", "selection.keep_rate_warmup_epochs=5", "reward.reinit_each_round=false",
                     "sac.critic_layernorm=true", "bc.prior_weight=1", "bc.prior_weight_end=0.1",
                     "bc.prior_decay_steps=30000", "bc.q_normalize=true", "bc.q_scale=std"]},
     # The protocol before it (20 epochs, 400 queries every 10k, fresh models, the paper's BC term).
-    "cpu-e20": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+    "cpu-e20": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
                 "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc"], "steps": 100_000,
                 "parallel": 2, "final_episodes": 100,
                 "set": [*CALIB, "query.interval_steps=10000", "query.per_round=400", "query.budget=4000",
@@ -98,7 +98,7 @@ PROTOCOLS = {
     "gpu": {"config": "configs/button-press.toml", "tasks": list(PAPER_TASKS),
             "eps": [0.2, 0.3, 0.4], "seeds": [0, 1, 2, 3, 4], "methods": list(METHODS), "steps": 1_000_000,
             "parallel": 4, "final_episodes": 100, "set": ["train.device=cuda"]},
-    "quick": {"config": "configs/quickstart.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0],
+    "quick": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4], "seeds": [0],
               "methods": ["trend", "pebble", "bc"], "steps": 1000, "parallel": 2, "final_episodes": 3,
               "set": ["train.torch_threads=1", "env.episode_length=250", "train.eval_every=500",
                       "train.eval_episodes=2", "sac.seed_steps=250", "query.interval_steps=250",
@@ -181,6 +181,8 @@ def recorded_config(done: dict) -> dict | None:
     args = done.get("args") or []
     try:
         config = ROOT / "configs" / Path(args[args.index("-c") + 1]).name  # today's copy of the file
+        if config.name == "quickstart.toml":  # the protocols ran on it before it followed the protocol:
+            config = config.with_name("protocol-base.toml")  # its frozen copy
         steps = int(args[args.index("--steps") + 1])
     except (ValueError, IndexError):
         return None

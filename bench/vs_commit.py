@@ -6,7 +6,7 @@ Three measurements, each the median over the repeats, each reported as new / old
 
     reward round   one round of tri-teaching on 1,200 labelled pairs, 10 epochs, three models
     update         TrendLearner.update() at the CPU protocol's settings (batch 256, bf16)
-    train          `trend train` at the CPU protocol's settings (bench/learn.py --protocol cpu) for
+    train          `trend train` at the CPU protocol's settings (bench/learn.py --protocol cpu-e20) for
                    --steps env steps: BC pretraining, the BC-policy seed steps, updates, reward
                    rounds, evaluations, checkpoints - the whole wall time of a run's first stretch
 
@@ -63,7 +63,9 @@ from trend_core.config import load_config
 from trend_core.demos import Demos
 from trend_core.learner import TrendLearner
 n = int(sys.argv[1])
-cfg = load_config("configs/quickstart.toml", environ={}, overrides={"train": {"device": "cpu"}})
+import os
+base = "configs/protocol-base.toml" if os.path.exists("configs/protocol-base.toml") else "configs/quickstart.toml"
+cfg = load_config(base, environ={}, overrides={"train": {"device": "cpu"}})
 rng = np.random.default_rng(1)
 demo = Demos("button-press-v3", [rng.standard_normal((501, 39)).astype(np.float32)],
              [rng.uniform(-1, 1, (500, 4)).astype(np.float32)], [np.zeros(500, np.float32)], [True], [0])
@@ -84,9 +86,13 @@ print(json.dumps({"s": (time.perf_counter() - t) / n}))
 
 
 def cpu_protocol_sets() -> list[str]:
+    """The settings both trees can run: the CPU protocol as it was when the speed goal was set
+    (cpu-e20; today's cpu protocol uses options the older commits do not have). Each tree reads its
+    own base config (configs/protocol-base.toml, older trees' quickstart.toml), so settings it turns on
+    (sac.compile) count for the new one."""
     from learn import PROTOCOLS
 
-    return list(PROTOCOLS["cpu"]["set"])
+    return list(PROTOCOLS["cpu-e20"]["set"])
 
 
 def worktree(commit: str) -> Path:
@@ -114,7 +120,9 @@ def probe(tree: Path, code: str, *args: str) -> dict:
 
 def train_wall(tree: Path, steps: int, sets: list[str]) -> float:
     with tempfile.TemporaryDirectory() as d:
-        cmd = [sys.executable, "-m", "services.cli", "train", "-c", "configs/quickstart.toml", "--run-dir",
+        base = "configs/protocol-base.toml" if (tree / "configs" / "protocol-base.toml").exists() else \
+            "configs/quickstart.toml"  # older trees: their quickstart was the protocols' base
+        cmd = [sys.executable, "-m", "services.cli", "train", "-c", base, "--run-dir",
                str(Path(d) / "run"), "--steps", str(steps), "--no-progress"]
         for s in sets:
             cmd += ["--set", s]

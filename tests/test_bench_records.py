@@ -25,7 +25,7 @@ def _old_spelling(sets: list[str]) -> list[str]:
 
 
 def _want(sets: list[str] = SETS) -> dict:
-    return learn.resolved_config(ROOT / "configs" / "quickstart.toml", sets, 100_000)
+    return learn.resolved_config(ROOT / "configs" / "protocol-base.toml", sets, 100_000)
 
 
 def test_a_record_of_old_command_arguments_matches_the_same_run_asked_for_today():

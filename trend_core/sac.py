@@ -138,9 +138,11 @@ class SAC:
         # Dynamic in the batch dimension only (alpha(t) moves rows between the replay and demo parts;
         # fully dynamic kernels, the feature sizes too, ran ~10% slower); each self-test runs on the
         # first update's own batch (its gradients are cleared before the update's backward).
-        opts = {"fallback_random": True}
+        opts: dict[str, object] = {"fallback_random": True}
         if torch.device(device).type == "cuda":  # replay each loss graph as one CUDA graph: no per-kernel launches
             opts["triton.cudagraphs"] = True  # (what mode="reduce-overhead" sets; not measured here)
+        else:  # the graph's launcher in C++, not Python: the same kernels (the same bits), less overhead
+            opts["cpp_wrapper"] = True  # a batch-256 update ~1.14x (interleaved, one thread)
         self._critic_loss_fn = MaybeCompiled(self._critic_loss, cfg.compile, None,
                                              "SAC's critic loss", options=opts, dynamic=None,
                                              batch_dynamic=True)
