@@ -138,9 +138,7 @@ BYTE_MUTATIONS: dict[str, Callable[[random.Random, bytes], bytes]] = {
 }
 
 
-def _blocks(msg) -> list[tuple[str, str]]:
-    """A Segment's packed blocks as (sub-message, field), physics included."""
-    return [("steps", "f32"), ("steps", "flags"), ("physics", "f64")]
+BLOCKS = [("steps", "f32"), ("steps", "flags"), ("physics", "f64")]  # a Segment's packed blocks (sub-message, field)
 
 
 SIZE_FIELDS = [("steps", "length"), ("steps", "obs_dim"), ("steps", "act_dim"), ("physics", "nq"), ("physics", "nv"),
@@ -150,7 +148,7 @@ SIZE_FIELDS = [("steps", "length"), ("steps", "obs_dim"), ("steps", "act_dim"), 
 def _mutate_segment(rng: random.Random, m, kind: str, legacy_template: bytes) -> None:
     import numpy as np
 
-    sub, field = rng.choice(_blocks(m))
+    sub, field = rng.choice(BLOCKS)
     holder = getattr(m, sub)
     if kind == "wrong_run":
         m.run = "other-run"

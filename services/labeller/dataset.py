@@ -21,7 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from services.bus import trend_pb2 as pb
-from services.bus.codec import decode_segment, encode_segment
+from services.bus.codec import PHYSICS_FIELDS, decode_segment, encode_segment
 from services.labeller.store import LabelStore
 from trend_core.segments import Segment, SegmentPhysics
 
@@ -37,7 +37,7 @@ def _array(value_type: pa.DataType) -> pa.DataType:
 # field -> (arrow value type, numpy dtype of the array)
 SEGMENT_ARRAYS = {"obs": (pa.float32(), "<f4"), "actions": (pa.float32(), "<f4"), "rewards": (pa.float32(), "<f4"),
                   "successes": (pa.bool_(), "|b1"), "terminals": (pa.bool_(), "|b1")}
-PHYSICS = ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos")  # float64 each
+PHYSICS = PHYSICS_FIELDS  # float64 each, in the wire order
 SEGMENT = pa.struct([("actor", pa.string()), ("episode", pa.uint64()), ("t0", pa.uint32()),
                      ("policy_version", pa.uint64()), ("task", pa.string()),
                      *[(f, _array(t)) for f, (t, _) in SEGMENT_ARRAYS.items()],
