@@ -44,7 +44,8 @@ def _records(path: Path, kind: str) -> list[dict]:
 
 
 def one_seed(seed: int, steps: int, root: Path) -> dict:
-    conf = write_config(root / f"s{seed}.toml", run="parity", steps=steps, slack=SLACK, label_timeout=LABEL_TIMEOUT_S)
+    conf = write_config(root / f"s{seed}.toml", run="parity", steps=steps, slack=SLACK, label_timeout=LABEL_TIMEOUT_S,
+                        reward_training="inline")
     t0 = time.time()
     la = Launcher(str(conf), root / f"up{seed}", actors=1, steps=steps, extra_env={"MUJOCO_GL": "egl"},
                   overrides=[f"train.seed={seed}"])

@@ -25,7 +25,8 @@ RETURN_TOLERANCE = 0.35
 def test_trend_up_with_one_lockstep_actor_matches_trend_train(tmp_path):
     # Slack of one 20-step segment: lockstep. Labels get 30 s, not the helper's 5: on a cold start the
     # first round's answers once took longer (4 of 20 in 5 s), and this test needs every one of them.
-    conf = write_config(tmp_path / "c.toml", steps=STEPS, slack=20, label_timeout=30)
+    # Rounds trained inline: the loop waits for each, as `trend train` does.
+    conf = write_config(tmp_path / "c.toml", steps=STEPS, slack=20, label_timeout=30, reward_training="inline")
     la = Launcher(str(conf), tmp_path / "up", actors=1, steps=STEPS, extra_env={"MUJOCO_GL": "egl"})
     assert la.run(display=False, max_wall_s=240) == 0
     up = status(la.run_dir)

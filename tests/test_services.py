@@ -221,3 +221,27 @@ def test_an_actor_with_several_envs_feeds_the_learner_and_keeps_the_ratio(tmp_pa
     assert st["done"] and st["env_steps"] >= 800 and st["updates"] == st["env_steps"] - 100
     episodes = {r["episode"] for r in metrics(la.run_dir, "train")}
     assert len(episodes) >= 6  # three envs, each finishing its own 100-step episodes
+
+
+def test_reward_rounds_train_on_their_own_thread_while_sac_and_the_actors_go_on(tmp_path):
+    # Lockstep credits (one 20-step segment of slack): an actor only steps on while updates are made.
+    # Rounds made slow on purpose (two pairs a minibatch, 30 epochs) so each spans many env steps.
+    conf = write_config(tmp_path / "c.toml", steps=1400, slack=20, label_timeout=30)
+    la = Launcher(str(conf), tmp_path / "up", 1, 1400, extra_env={"MUJOCO_GL": "egl"},
+                  overrides=["reward.batch_size=2", "reward.epochs=30", "reward.early_stop_acc=1.0"])
+    assert la.run(display=False, max_wall_s=300) == 0
+    st = status(la.run_dir)
+    rounds = metrics(la.run_dir, "reward")
+    assert st["done"] and st["env_steps"] >= 1400 and len(rounds) >= 4
+    # The first round is inline (nothing learns before it); later ones land env steps after they
+    # started, which the actor could only take because SAC went on updating meanwhile.
+    assert rounds[0]["env_steps"] == rounds[0]["started_at"]
+    later = [r["env_steps"] - r["started_at"] for r in rounds[1:]]
+    assert max(later) > 40, later
+    assert all(r["train_s"] > 0 for r in rounds)
+    # Each trained on the labels in when it started: every label reached a round, none twice.
+    assert [r["labels_total"] for r in rounds] == sorted(r["labels_total"] for r in rounds)
+    assert st["labels"] == rounds[-1]["labels_total"] == sum(r["labels_new"] for r in rounds)
+    # The update ratio held throughout (one per env step from the first round on).
+    assert st["updates"] == st["env_steps"] - rounds[0]["asked_at"]
+    assert not st["reward_training"]  # the last round landed before the final checkpoint

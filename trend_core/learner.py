@@ -16,7 +16,9 @@ work over a run:
 
 from __future__ import annotations
 
+import copy
 import io
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +29,7 @@ from trend_core.demos import Demos
 from trend_core.queries import SegmentPool, sample_queries
 from trend_core.replay import ReplayBuffer, concat_batches, expert_fraction, linear_schedule, to_tensors
 from trend_core.reward import RewardEnsemble, ranking_agreement
-from trend_core.reward_training import PreferenceDataset, RewardTrainer, RoundStats
+from trend_core.reward_training import LabelPrefix, PreferenceDataset, RewardTrainer, RoundStats
 from trend_core.sac import SAC
 from trend_core.segments import Segment
 from trend_core.teacher import NO_PREFERENCE, rational_label
@@ -94,6 +96,8 @@ class TrendLearner:
         self.last_round: RoundStats | None = None
         self.labels_seen: set[int] = set()
         self.reward_norm = (0.0, 1.0)  # (shift, scale): SAC's reward = (r_hat - shift) / scale
+        self._round_open = False  # between start_reward and land_reward
+        self._frozen_reward: RewardEnsemble | None = None
 
     # ---- data in -------------------------------------------------------------------------
     def add_segment(self, seg: Segment) -> int:
@@ -111,8 +115,9 @@ class TrendLearner:
     def reward_of(self, obs: np.ndarray, act: np.ndarray, pessimism: float = 0.0) -> np.ndarray:
         """r_hat: the ensemble-mean learned reward (minus ``pessimism`` standard deviations of the
         members', see RewardEnsemble.reward)."""
-        return self.ensemble.reward(torch.as_tensor(obs, device=self.device),
-                                    torch.as_tensor(act, device=self.device), pessimism).cpu().numpy()
+        ensemble = self._frozen_reward or self.ensemble  # a round training on another thread: the last reward
+        return ensemble.reward(torch.as_tensor(obs, device=self.device),
+                               torch.as_tensor(act, device=self.device), pessimism).cpu().numpy()
 
     def sac_reward(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """r_hat as SAC gets it before normalisation: pessimistic when sac.reward_pessimism > 0."""
@@ -212,7 +217,27 @@ class TrendLearner:
 
     def train_reward(self) -> RoundStats:
         """One reward round on every label so far, then relabel replay (and demos) with r_hat."""
-        stats = self.reward_trainer.train_round(self.prefs)
+        return self.land_reward(self.start_reward(background=False)())
+
+    def start_reward(self, background: bool = True) -> Callable[[], RoundStats]:
+        """A reward round in two halves (train_reward runs both at once): this call opens it on the
+        caller's thread and returns its training, which ``land_reward`` takes the result of. With
+        ``background``, the training may run on another thread while this one keeps adding data and
+        updating SAC: it trains on the labels in at this call (later ones wait for the next round),
+        and until it lands, r_hat for new data comes from a copy of the ensemble as it was. Between
+        the two halves nothing may checkpoint, ask queries or start another round."""
+        if self._round_open:
+            raise RuntimeError("a reward round is already open")
+        self._round_open = True
+        if background:
+            self._frozen_reward = copy.deepcopy(self.ensemble)
+        data = LabelPrefix(self.prefs)
+        fresh = self.reward_trainer.start_round(len(data))
+        return lambda: self.reward_trainer.run_round(data, fresh)
+
+    def land_reward(self, stats: RoundStats) -> RoundStats:
+        """The round's new reward takes over: relabel replay (and demos) with it."""
+        self._frozen_reward, self._round_open = None, False
         self.reward_rounds += 1
         self.replay.relabel(self.sac_reward)
         if self.cfg.sac.reward_normalize == "std" and len(self.replay):
@@ -247,7 +272,7 @@ class TrendLearner:
         return {"reward_epochs": stats.epochs, "reward_acc": stats.train_acc, "reward_loss": stats.loss,
                 "selected_frac": stats.selected_frac, "clean_ratio": stats.clean_ratio,
                 "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
-                "labels_total": len(self.prefs), **self.reward_quality()}
+                "labels_total": stats.labels, **self.reward_quality()}
 
     # ---- policy --------------------------------------------------------------------------
     def pretrain_bc(self, progress=None) -> list[float]:
@@ -350,6 +375,8 @@ class TrendLearner:
 
     # ---- checkpoint ----------------------------------------------------------------------
     def state_dict(self) -> dict:
+        if self._round_open:  # its trainer is half-way through the round
+            raise RuntimeError("no checkpoint while a reward round is open")
         return {
             "sac": self.sac.state_dict(), "ensemble": self.ensemble.state_dict(),
             "reward_trainer": self.reward_trainer.state_dict(), "replay": self.replay.state_dict(),

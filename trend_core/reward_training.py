@@ -61,8 +61,20 @@ class PreferenceDataset:
         self.add(s["obs"], s["act"], s["y"], s["y_true"])
 
 
+class LabelPrefix:
+    """The first ``n`` pairs of a PreferenceDataset, fixed: what a round trains on while labels keep
+    coming (the dataset only appends, into arrays it never reallocates)."""
+
+    def __init__(self, data: PreferenceDataset):
+        self.obs, self.act, self.y, self.y_true, self.n = data.obs, data.act, data.y, data.y_true, data.n
+
+    def __len__(self) -> int:
+        return self.n
+
+
 @dataclass
 class RoundStats:
+    labels: int = 0  # pairs the round trained on
     epochs: int = 0
     train_acc: float = 0.0  # ensemble accuracy against the given labels, last epoch
     loss: float = 0.0
@@ -103,15 +115,27 @@ class RewardTrainer:
 
     def train_round(self, data: PreferenceDataset, epochs: int | None = None,
                     early_stop_acc: float | None = None) -> RoundStats:
-        epochs = self.cfg.epochs if epochs is None else epochs
-        early = self.cfg.early_stop_acc if early_stop_acc is None else early_stop_acc
+        return self.run_round(data, self.start_round(len(data)), epochs, early_stop_acc)
+
+    def start_round(self, labels: int) -> bool:
+        """A round's opening, on ``labels`` pairs: the round count, fresh models where due (drawn
+        from the global torch RNG, so it runs on the caller's thread), the learning rate. Returns
+        whether the models are fresh: ``run_round``'s argument."""
         self.rounds += 1
         fresh = self.fresh_round()
         self.selector.start_round(fresh_models=fresh)
         if fresh:
             self._reinitialise()
-        self._set_lr(len(data))
-        stats = RoundStats()
+        self._set_lr(labels)
+        return fresh
+
+    def run_round(self, data: PreferenceDataset | LabelPrefix, fresh: bool, epochs: int | None = None,
+                  early_stop_acc: float | None = None) -> RoundStats:
+        """A round's epochs. Reads ``data`` and writes only this trainer and its ensemble, and draws
+        nothing from torch's global RNG: it may run on a thread of its own."""
+        epochs = self.cfg.epochs if epochs is None else epochs
+        early = self.cfg.early_stop_acc if early_stop_acc is None else early_stop_acc
+        stats = RoundStats(labels=len(data))
         for epoch in range(epochs):
             # The selector's warm-up counts epochs over the whole run, not per round: only a
             # model that has not yet learned anything should train on every pair (with fresh
@@ -175,7 +199,7 @@ class RewardTrainer:
         seen[:, :have] = self._seen
         self._cache, self._seen = grown, seen
 
-    def train_epoch(self, data: PreferenceDataset, epoch: int) -> dict[str, float]:
+    def train_epoch(self, data: PreferenceDataset | LabelPrefix, epoch: int) -> dict[str, float]:
         n, bs, k_models = len(data), self.cfg.batch_size, len(self.ensemble)
         self._grow_cache(n)
         if n == 0:

@@ -3,7 +3,8 @@
 Loop (single thread; Zenoh callbacks only enqueue):
   drain segments -> learner.steps_taken, add_segment     drain labels -> learner.add_labels
   reward round when learner.round_due(): publish queries; the round waiter (rounds.py) says when to
-  train: sync (scripted) when all labels are in or the timeout, async (vlm, human) as labels come
+  train: sync (scripted) when all labels are in or the timeout, async (vlm, human) as labels come;
+  the round trains on a thread of its own (learner.reward_training) and lands when it is done
   SAC updates while learner.updates_owed() (the same schedule `trend train` follows)
   publish weights every ``publish_every`` updates; env-step credits (credits.py, the rate limiter)
   checkpoint periodically and on shutdown; status file and metrics in the run folder; at the end the
@@ -13,6 +14,7 @@ Loop (single thread; Zenoh callbacks only enqueue):
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import math
 import queue
 import signal
@@ -91,6 +93,9 @@ class LearnerService:
         # that goes to learning once it may learn (the rest is the bus, reward rounds, checkpoints).
         self._update_s = 0.0
         self._learning_since: float | None = None
+        # A reward round training on its own thread: (future, what its record says, when it started).
+        self._round_job: tuple[concurrent.futures.Future, dict, float] | None = None
+        self._round_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="reward-round")
         self.status: dict = {}
 
     # ---- lifecycle ---------------------------------------------------------------------
@@ -147,10 +152,12 @@ class LearnerService:
                 self._final_eval()
         finally:
             try:
+                self._land_round(wait=True)  # a stop lets the round in training finish: it checkpoints
                 path = self.checkpoint()
                 self.control_pub.put(self._control(stop=self.done).SerializeToString())
                 self._write_status(final=True, checkpoint=str(path))
             finally:
+                self._round_pool.shutdown(wait=True)
                 self._close()  # an open Zenoh session can hang the interpreter's exit
         return self.status
 
@@ -273,9 +280,9 @@ class LearnerService:
             if now - last_status > lc.status_every_s:
                 self._write_status()
                 last_status = now
-            if now - self.last_ckpt > lc.checkpoint_every_s:
-                self.checkpoint()
-            if not self.waiter.blocks_updates() and self.learner.done():
+            if now - self.last_ckpt > lc.checkpoint_every_s and self._round_job is None:
+                self.checkpoint()  # (a round in training: right after it lands)
+            if not self.waiter.blocks_updates() and self.learner.done() and self._round_job is None:
                 self.done = True
                 break
             if not did:
@@ -343,7 +350,7 @@ class LearnerService:
 
     def _round_due(self) -> bool:
         # Queries published while no labeller listens would be lost: wait for one to be alive.
-        return (bool(self.labellers) and self.waiter.may_open(time.time())
+        return (bool(self.labellers) and self._round_job is None and self.waiter.may_open(time.time())
                 and self.learner.round_due(while_pending=self.waiter.mode == "async"))
 
     def _add_label(self, qid: int, y: float) -> int:
@@ -444,6 +451,9 @@ class LearnerService:
     def _reward_round(self) -> None:
         lrn, w = self.learner, self.waiter
         now = time.time()
+        if self._round_job is not None:
+            self._land_round(wait=False)
+            return
         if self._round_due():
             abandoned = lrn.abandon_pending()  # async: the last round's unanswered queries stay welcome
             asked_at = lrn.env_steps
@@ -469,10 +479,31 @@ class LearnerService:
             w.skipped(now)
             self.run.log("reward_skipped", env_steps=lrn.env_steps, abandoned=abandoned)
             return
-        stats = lrn.train_reward()
-        wait = w.trained(now, len(lrn.pending))
-        self.run.log("reward", env_steps=lrn.env_steps, round=lrn.reward_rounds, abandoned=abandoned,
-                     late_waiting=len(lrn.late), **wait, **lrn.round_record(stats))
+        # Nothing learns before the first reward: that round runs inline, whatever the setting.
+        background = self.cfg.learner.reward_training == "background" and lrn.reward_rounds > 0
+        train = lrn.start_reward(background=background)
+        record = {"abandoned": abandoned, "started_at": lrn.env_steps, **w.trained(now, len(lrn.pending))}
+        t0 = time.perf_counter()
+        if background:
+            self._round_job = (self._round_pool.submit(train), record, t0)
+            return
+        done: concurrent.futures.Future = concurrent.futures.Future()
+        done.set_result(train())
+        self._round_job = (done, record, t0)
+        self._land_round(wait=True)
+
+    def _land_round(self, wait: bool) -> None:
+        """The round in training takes over once it is done (``wait``: block until then)."""
+        if self._round_job is None or not (wait or self._round_job[0].done()):
+            return
+        future, record, t0 = self._round_job
+        stats = future.result()  # a round that failed fails the learner, as an inline one would
+        train_s = time.perf_counter() - t0
+        self._round_job = None
+        lrn = self.learner
+        lrn.land_reward(stats)
+        self.run.log("reward", env_steps=lrn.env_steps, round=lrn.reward_rounds, late_waiting=len(lrn.late),
+                     train_s=train_s, **record, **lrn.round_record(stats))
 
     def _final_eval(self) -> None:
         """The final policy, on the env and episodes `trend train` evaluates it on: in-process, so a
@@ -503,7 +534,8 @@ class LearnerService:
             "segment_versions": {a: list(v) for a, v in self.seg_versions.items()},
             "label_seq": self.label_seq, "recovering": self.recovery.active,
             "labels_evicted": self.evicted["labels"], "labels_evicted_used": self.evicted["used"],
-            "rounds_mode": self.waiter.mode, "queries_pending": len(lrn.pending), "queries_late": len(lrn.late),
+            "rounds_mode": self.waiter.mode, "reward_training": self._round_job is not None,
+            "queries_pending": len(lrn.pending), "queries_late": len(lrn.late),
             "queries_abandoned": self.abandoned, "labels_untrained": self.waiter.new_labels,
             "final": final, "done": self.done, "time": time.time(), **extra,
         }
