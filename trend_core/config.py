@@ -64,7 +64,9 @@ class RewardConfig(_Section):
     # its optimiser over the first third of the feedback budget).
     lr_warmup_labels: int | None = Field(None, ge=1)
     segment_length: int = Field(50, ge=2, le=500)
-    bf16: bool = False  # bf16 autocast for reward training (CPU/GPU)
+    # bf16 autocast for reward training; "auto": where the device computes bf16 in hardware (AMX,
+    # AVX-512 BF16, a CUDA GPU), fp32 elsewhere (trend_core/kernels.py use_bf16)
+    bf16: bool | Literal["auto"] = False
     # torch.compile the ensemble's training forward pass (trend_core/kernels.py; eager where it
     # cannot compile). Same results up to the last bits; ~0.7x the epoch time on a 2-core CPU.
     compile: bool = True
@@ -156,7 +158,7 @@ class SACConfig(_Section):
     seed_steps: int = Field(1000, ge=0)  # uniform-random actions before the first update
     updates_per_step: float = Field(1.0, gt=0)
     replay_capacity: int = Field(1_000_000, ge=1000)
-    bf16: bool = False  # bf16 autocast for SAC updates
+    bf16: bool | Literal["auto"] = False  # bf16 autocast for SAC updates; "auto" as reward.bf16
     # torch.compile the update's two loss graphs, forward and backward (trend_core/kernels.py; eager
     # where it cannot compile). Same method, the last bits differ from eager: a run repeats bit for
     # bit with the same setting on the same machine. Off in the schema so tests stay eager and quick.

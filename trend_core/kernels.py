@@ -21,6 +21,22 @@ from typing import Any
 
 import torch
 
+from trend_core.provenance import cpu_has_native_bf16
+
+
+def use_bf16(setting: bool | str, device: torch.device) -> bool:
+    """``reward.bf16`` / ``sac.bf16`` resolved: "auto" is bf16 where the device computes it in hardware
+    (a CUDA GPU with bf16, a CPU with AMX or AVX-512 BF16), else fp32. An explicit true on a device
+    without it is kept (a run repeats its config), with a warning: it is several times slower there."""
+    native = torch.cuda.is_bf16_supported() if device.type == "cuda" else (
+        device.type == "cpu" and cpu_has_native_bf16())
+    if setting == "auto":
+        return native
+    if setting and not native:
+        warnings.warn(f"bf16 autocast on a {device.type} without bf16 units: several times slower than fp32 "
+                      'here (bf16 = "auto" picks fp32 on such machines)', RuntimeWarning, stacklevel=3)
+    return bool(setting)
+
 
 def adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
     params = list(params)

@@ -46,17 +46,38 @@ def git_state() -> dict[str, str | bool | None]:
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 
-def device_info(device: str | None = None) -> dict[str, str | None]:
-    """The torch device a run computes on, with the accelerator's (or the CPU's) model name."""
-    info: dict[str, str | None] = {"device": device, "name": None}
+def device_info(device: str | None = None) -> dict[str, str | bool | None]:
+    """The torch device a run computes on, with the accelerator's (or the CPU's) model name, and
+    whether it computes bf16 in hardware: one CPU model name covers machines with and without AMX,
+    and their bf16 results (and speed) differ."""
+    info: dict[str, str | bool | None] = {"device": device, "name": None}
     if device and device.startswith("cuda"):
         import torch
 
         if torch.cuda.is_available():
             info["name"] = torch.cuda.get_device_name(torch.device(device))
+            info["bf16_native"] = torch.cuda.is_bf16_supported()
     else:
         info["name"] = _cpu_model()
+        info["bf16_native"] = cpu_has_native_bf16()
     return info
+
+
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (Linux's /proc/cpuinfo; empty elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def cpu_has_native_bf16() -> bool:
+    """bf16 matmuls in hardware (AMX or AVX-512 BF16). Without them torch computes bf16 through
+    conversions: a 256x256 matmul took 6x fp32's time on an AVX-512 CPU without them."""
+    return bool(cpu_flags() & {"amx_bf16", "avx512_bf16"})
 
 
 def _cpu_model() -> str | None:

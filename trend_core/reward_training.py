@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from trend_core.config import RewardConfig, SelectionConfig
-from trend_core.kernels import MaybeCompiled, adam
+from trend_core.kernels import MaybeCompiled, adam, use_bf16
 from trend_core.reward import (
     RewardEnsemble,
     binary_preference_loss,
@@ -95,6 +95,7 @@ class RewardTrainer:
         self.cfg = cfg
         self.selection = selection
         self.device = device
+        self.bf16 = use_bf16(cfg.bf16, torch.device(device))
         self.selector = make_selector(selection)
         # One Adam over the batched weights: Adam is elementwise, so this is K per-model Adams.
         self.opt = adam(ensemble.parameters(), cfg.lr)
@@ -109,7 +110,7 @@ class RewardTrainer:
         self._seen = np.zeros((len(ensemble), 0), bool)
 
     def _autocast(self):
-        if self.cfg.bf16:
+        if self.bf16:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 

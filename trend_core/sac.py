@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trend_core.config import SACConfig
-from trend_core.kernels import MaybeCompiled, adam
+from trend_core.kernels import MaybeCompiled, adam, use_bf16
 from trend_core.nets import EnsembleLayerNorm, EnsembleLinear, mlp
 
 
@@ -118,6 +118,7 @@ class SAC:
     def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig, device: torch.device):
         self.cfg = cfg
         self.device = device
+        self.bf16 = use_bf16(cfg.bf16, torch.device(device))
         self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.layers, cfg.log_std_min, cfg.log_std_max).to(device)
         ln = cfg.critic_layernorm
         self.critic = TwinCritic(obs_dim, act_dim, cfg.hidden, cfg.layers, layernorm=ln).to(device)
@@ -159,7 +160,7 @@ class SAC:
         return self.log_alpha.exp()
 
     def _autocast(self):
-        if self.cfg.bf16:
+        if self.bf16:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
