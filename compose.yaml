@@ -39,6 +39,9 @@ services:
   learner:
     <<: *trend
     command: ["trend", "learner", "--run-dir", "/runs/${TREND_RUN:-compose}"]
+    # On `docker compose stop` the learner lets a reward round in training finish, then writes its
+    # final checkpoint (replay included): Docker's default 10 s would kill it half-way.
+    stop_grace_period: 2m
     environment:
       <<: *trend-env
       TREND_ROLE: learner

@@ -365,16 +365,20 @@ def markdown_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-README_MARK = ("<!-- learn-table:start -->", "<!-- learn-table:end -->")
+def readme_marks(protocol: str) -> tuple[str, str]:
+    """The README block a protocol's table goes into (the cpu protocol's is the plain one)."""
+    tag = "learn-table" if protocol == "cpu" else f"learn-table:{protocol}"
+    return f"<!-- {tag}:start -->", f"<!-- {tag}:end -->"
 
 
-def write_readme_table(readme: Path, table: str) -> None:
-    """Replace the generated block between the markers in the README."""
+def write_readme_table(readme: Path, table: str, protocol: str = "cpu") -> None:
+    """Replace the protocol's marked block in the README with the generated table."""
+    start, end = readme_marks(protocol)
     text = readme.read_text()
-    pat = re.compile(re.escape(README_MARK[0]) + ".*?" + re.escape(README_MARK[1]), re.S)
+    pat = re.compile(re.escape(start) + ".*?" + re.escape(end), re.S)
     if not pat.search(text):
-        raise SystemExit(f"{readme} has no {README_MARK[0]} ... {README_MARK[1]} block")
-    readme.write_text(pat.sub(lambda _m: f"{README_MARK[0]}\n{table}\n{README_MARK[1]}", text))
+        raise SystemExit(f"{readme} has no {start} ... {end} block")
+    readme.write_text(pat.sub(lambda _m: f"{start}\n{table}\n{end}", text))
 
 
 def main() -> None:
@@ -436,7 +440,7 @@ def main() -> None:
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(report, indent=1))
     if args.readme:
-        write_readme_table(Path(args.readme), table)
+        write_readme_table(Path(args.readme), table, protocol)
     from services.plot import plot_runs
 
     for t in proto["tasks"]:

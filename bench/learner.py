@@ -3,8 +3,10 @@
 Baseline ("plain SAC"): the way single-file implementations write it — two separate Q networks
 with their own forward passes, one optimiser each for Q, actor and temperature, fp32, no BC term.
 Ours: TrendLearner.update() — replay sampling, the alpha(t) demo share, SAC + lambda_BC * BC,
-fused twin critics — in fp32, with bf16 autocast, and with bf16 and its two loss graphs compiled
-(sac.compile, the protocol's setting; "ratio" is this one, "ratio_eager" the eager bf16 one).
+fused twin critics — in fp32 and with bf16 autocast, each eager and with its two loss graphs compiled
+(sac.compile). "ratio" is the compiled update in the precision ``bf16 = "auto"`` picks on this device
+(bf16 where it computes bf16 in hardware, fp32 elsewhere: the quickstart's setting), "ratio_eager"
+the same precision eager.
 Same sizes: batch 256 and 512, 3x256 networks, obs 39, action 4, replay of 100k transitions, one
 target update every 2 steps.
 
@@ -28,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from _common import emit
 from torch import nn
+
+from trend_core.kernels import use_bf16
 
 OBS, ACT, HID, BATCH = 39, 4, 256, 512
 
@@ -215,30 +219,34 @@ def main() -> None:
     data = fill(100_000, np.random.default_rng(0))
     out: dict[str, object] = {"bench": "learner", "device": str(device), "threads": torch.get_num_threads(),
                               "chunks": chunks, "per_chunk": per_chunk, "warmup": args.warmup}
+    bf16 = use_bf16("auto", device)
+    prec = "bf16" if bf16 else "fp32"
+    out.update(precision=prec, bf16_native=bf16)
     for batch in (256, 512):
-        steppers = {"plain": plain_stepper(data, batch, device), "ours_fp32": ours_stepper(data, batch, False, device),
-                    "ours_bf16": ours_stepper(data, batch, True, device),
-                    "ours_bf16_compiled": ours_stepper(data, batch, True, device, compile_=True)}
+        steppers = {"plain": plain_stepper(data, batch, device)}
+        for p_name, p_bf16 in (("fp32", False), ("bf16", True)):
+            steppers[f"ours_{p_name}"] = ours_stepper(data, batch, p_bf16, device)
+            steppers[f"ours_{p_name}_compiled"] = ours_stepper(data, batch, p_bf16, device, compile_=True)
         rates = interleaved(steppers, chunks, per_chunk, args.warmup, device)
 
         def over_plain(name: str, rates: dict[str, list[float]] = rates) -> dict[str, float]:
             return _stats([o / b for o, b in zip(rates[name], rates["plain"], strict=True)])
 
-        flops = update_flops(steppers["ours_bf16"])  # the compiled update does the same arithmetic
-        peak = matmul_peak(batch, True, device)
-        ups = float(np.median(rates["ours_bf16_compiled"]))
-        res = {"updates_per_s": {k: _stats(v) for k, v in rates.items()}, "ratio": over_plain("ours_bf16_compiled"),
-               "ratio_eager": over_plain("ours_bf16"), "ratio_fp32": over_plain("ours_fp32"),
+        flops = update_flops(steppers[f"ours_{prec}"])  # the compiled update does the same arithmetic
+        peak = matmul_peak(batch, bf16, device)
+        ups = float(np.median(rates[f"ours_{prec}_compiled"]))
+        res = {"updates_per_s": {k: _stats(v) for k, v in rates.items()},
+               "ratio": over_plain(f"ours_{prec}_compiled"), "ratio_eager": over_plain(f"ours_{prec}"),
+               **{f"ratio_{k.removeprefix('ours_')}": over_plain(k) for k in steppers if k != "plain"},
                "update_gflop": flops / 1e9, "matmul_peak_gflops": peak / 1e9, "peak_fraction": ups * flops / peak}
         out[f"batch_{batch}"] = res
-        r = res["ratio"]
-        print(f"batch {batch}: plain {res['updates_per_s']['plain']['median']:.1f} | ours fp32 "
-              f"{res['updates_per_s']['ours_fp32']['median']:.1f} | bf16 "
-              f"{res['updates_per_s']['ours_bf16']['median']:.1f} | bf16 compiled {ups:.1f} updates/s; "
-              f"ratio compiled {r['median']:.2f} [{r['min']:.2f}, {r['max']:.2f}], eager bf16 "
-              f"{res['ratio_eager']['median']:.2f}, fp32 {res['ratio_fp32']['median']:.2f}; "
-              f"{flops / 1e9:.2f} GFLOP an update, "
-              f"{100 * res['peak_fraction']:.0f}% of the {peak / 1e9:.0f} GFLOP/s its matmul shapes reach in bf16")
+        r, med = res["ratio"], {k: v["median"] for k, v in res["updates_per_s"].items()}
+        print(f"batch {batch}: plain {med['plain']:.1f} | ours fp32 {med['ours_fp32']:.1f}, compiled "
+              f"{med['ours_fp32_compiled']:.1f} | bf16 {med['ours_bf16']:.1f}, compiled "
+              f"{med['ours_bf16_compiled']:.1f} "
+              f"updates/s; ratio ({prec}, compiled) {r['median']:.2f} [{r['min']:.2f}, {r['max']:.2f}], eager "
+              f"{res['ratio_eager']['median']:.2f}; {flops / 1e9:.2f} GFLOP an update, "
+              f"{100 * res['peak_fraction']:.0f}% of the {peak / 1e9:.0f} GFLOP/s its matmul shapes reach in {prec}")
     b512, b256 = out["batch_512"], out["batch_256"]
     out.update(ratio=b512["ratio"]["median"], ratio_256=b256["ratio"]["median"],  # type: ignore[index]
                peak_fraction=b512["peak_fraction"])  # type: ignore[index]

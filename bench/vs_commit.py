@@ -5,12 +5,14 @@ tree, the two trees alternating (A B B A ...), so a drift in this machine's spee
 Three measurements, each the median over the repeats, each reported as new / old time:
 
     reward round   one round of tri-teaching on 1,200 labelled pairs, 10 epochs, three models
-    update         TrendLearner.update() at the CPU protocol's settings (batch 256, bf16)
+    update         TrendLearner.update() at the CPU protocol's settings (batch 256)
     train          `trend train` at the CPU protocol's settings (bench/learn.py --protocol cpu-e20) for
                    --steps env steps: BC pretraining, the BC-policy seed steps, updates, reward
                    rounds, evaluations, checkpoints - the whole wall time of a run's first stretch
 
-Each subprocess uses one torch thread (as the protocol's runs do). Numbers from this machine move
+Each subprocess uses one torch thread (as the protocol's runs do). All three compute in the precision
+``bf16 = "auto"`` picks on this machine (--precision): bf16 where the CPU has bf16 units, fp32 where a
+bf16 matmul costs 6x fp32's. Numbers from this machine move
 by 3x within an hour: only the ratios taken in the same run mean anything.
 
     python bench/vs_commit.py --base 6aafbf0 --quick
@@ -62,10 +64,10 @@ torch.set_num_threads(1)
 from trend_core.config import load_config
 from trend_core.demos import Demos
 from trend_core.learner import TrendLearner
-n = int(sys.argv[1])
+n, bf16 = int(sys.argv[1]), sys.argv[2] == "1"
 import os
 base = "configs/protocol-base.toml" if os.path.exists("configs/protocol-base.toml") else "configs/quickstart.toml"
-cfg = load_config(base, environ={}, overrides={"train": {"device": "cpu"}})
+cfg = load_config(base, environ={}, overrides={"train": {"device": "cpu"}, "sac": {"bf16": bf16}})
 rng = np.random.default_rng(1)
 demo = Demos("button-press-v3", [rng.standard_normal((501, 39)).astype(np.float32)],
              [rng.uniform(-1, 1, (500, 4)).astype(np.float32)], [np.zeros(500, np.float32)], [True], [0])
@@ -157,7 +159,13 @@ def main() -> None:
     p.add_argument("--updates", type=int, default=300)
     p.add_argument("--steps", type=int, default=15_000, help="env steps of the `trend train` stretch")
     p.add_argument("--only", nargs="*", default=["reward", "update", "train"])
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
+                   help="auto: bf16 where this CPU computes it in hardware, else fp32")
     args = p.parse_args()
+    from trend_core.provenance import cpu_has_native_bf16
+
+    bf16 = args.precision == "bf16" or (args.precision == "auto" and cpu_has_native_bf16())
+    flag, prec = ("1" if bf16 else "0"), ("bf16" if bf16 else "fp32")
     if args.quick:
         args.repeats, args.labels, args.epochs, args.updates, args.steps = 2, 256, 2, 60, 0
     trees = {"old": worktree(args.base), "new": ROOT}
@@ -165,17 +173,18 @@ def main() -> None:
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True).strip(), "repeats": args.repeats}
     if "reward" in args.only:
         res = alternate(args.repeats, lambda s: probe(trees[s], PROBE_REWARD, str(args.labels), str(args.epochs),
-                                                      "1")["s"])
-        out["reward_round"] = {"labels": args.labels, "epochs": args.epochs, "bf16": True, **summary(res)}
+                                                      flag)["s"])
+        out["reward_round"] = {"labels": args.labels, "epochs": args.epochs, "bf16": bf16, **summary(res)}
         print(f"reward round ({args.labels} labels, {args.epochs} epochs): old {np.median(res['old']):.1f}s new "
               f"{np.median(res['new']):.1f}s -> {out['reward_round']['ratio']:.2f}x the time")
     if "update" in args.only:
-        res = alternate(args.repeats, lambda s: probe(trees[s], PROBE_UPDATE, str(args.updates))["s"])
-        out["update"] = {"updates": args.updates, **summary(res)}
-        print(f"update (batch 256, bf16): old {1e3 * np.median(res['old']):.1f} ms new "
+        res = alternate(args.repeats, lambda s: probe(trees[s], PROBE_UPDATE, str(args.updates), flag)["s"])
+        out["update"] = {"updates": args.updates, "bf16": bf16, **summary(res)}
+        print(f"update (batch 256, {prec}): old {1e3 * np.median(res['old']):.1f} ms new "
               f"{1e3 * np.median(res['new']):.1f} ms -> {out['update']['ratio']:.2f}x the time")
     if "train" in args.only and args.steps > 0:
-        sets = cpu_protocol_sets() + [f"train.total_steps={args.steps}"]
+        sets = cpu_protocol_sets() + [f"train.total_steps={args.steps}", f"sac.bf16={str(bf16).lower()}",
+                                      f"reward.bf16={str(bf16).lower()}"]
         res = alternate(args.repeats, lambda s: train_wall(trees[s], args.steps, sets))
         out["train"] = {"steps": args.steps, "set": sets, **summary(res)}
         print(f"trend train ({args.steps} env steps, CPU protocol): old {np.median(res['old']):.0f}s new "

@@ -50,6 +50,8 @@ def test_compose_file_is_valid_for_docker_compose_v2():
         assert json.loads(env["TREND_BUS__CONNECT"]) == ["tcp/router:7447"]  # explicit: no multicast across bridges
         assert services[name]["restart"] == "unless-stopped"
     assert services["learner"]["depends_on"]["router"]["condition"] == "service_healthy"
+    # a stop lets a reward round in training finish and the final checkpoint be written
+    assert services["learner"]["stop_grace_period"] == "2m0s"
     assert {"gemini_api_key", "annotator_tokens"} <= set(cfg["secrets"])
     assert services["labeller"]["ports"][0]["target"] == 8080
 
