@@ -48,7 +48,9 @@ def test_a_slow_labeller_never_stops_updates_and_every_late_label_is_used(tmp_pa
     run = la.run_dir
     try:
         health = lambda: httpx.get(url + "/api/health", timeout=2).json()  # noqa: E731
-        wait_for(lambda: _ok(health).get("queries_pending", 0) >= 20, 120, "the first round's queries")
+        # Three processes start first (torch, MuJoCo, Zenoh): on a loaded 2-core machine that once took
+        # over 120 s (the CI beside a learning run); the test's own waits start after this.
+        wait_for(lambda: _ok(health).get("queries_pending", 0) >= 20, 240, "the first round's queries")
         assert _answer(url, 5) == 5  # 5 of 20: enough for a first reward (retrain_labels)
         wait_for(lambda: status(run).get("reward_rounds", 0) >= 1, 60, "the first reward, trained on 5 labels")
         st = status(run)
