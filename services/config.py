@@ -65,9 +65,10 @@ class LearnerServiceConfig(_Section):
     # Where a reward round trains. "background": on a thread of its own while SAC keeps updating (and
     # the actors keep stepping) on the reward it has; the new reward lands, and relabels replay, when
     # the round is done. "inline": the loop waits for the round; with rounds = "sync" that is lockstep
-    # with `trend train` (what bench/parity.py compares). A run's first round is always inline:
-    # nothing can update before it.
-    reward_training: Literal["background", "inline"] = "background"
+    # with `trend train` (what bench/parity.py compares). "auto": background with async rounds (people,
+    # a VLM: the labels trickle in anyway), inline with sync ones (the scripted labeller, as the CPU
+    # protocol measured it). A run's first round is always inline: nothing can update before it.
+    reward_training: Literal["auto", "background", "inline"] = "auto"
     label_timeout_s: float = Field(120.0, gt=0)  # a sync round gives up on missing labels after this
     retrain_labels: int = Field(50, ge=1)  # async: retrain the reward once this many new labels are in
     retrain_after_s: float = Field(300.0, gt=0)  # async: or once the oldest untrained label is this old

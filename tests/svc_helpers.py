@@ -46,7 +46,7 @@ policy_wait_s = 5
 
 def write_config(path: Path, run: str = "t", steps: int = 1000, max_feedback: int = 400, label_timeout: float = 5,
                  ckpt_s: float = 60, slack: int = 100, pool_episodes: int = 100, extra: str = "",
-                 reward_training: str = "background") -> Path:
+                 reward_training: str = "auto") -> Path:
     path.write_text(TINY_TOML.format(run=run, steps=steps, max_feedback=max_feedback, label_timeout=label_timeout,
                                      ckpt_s=ckpt_s, slack=slack, pool_episodes=pool_episodes,
                                      reward_training=reward_training) + extra)

@@ -6,7 +6,7 @@ from __future__ import annotations
 from services.config import load_service_config
 from services.learner.credits import CreditLimiter
 from services.learner.evals import EvalAggregator
-from services.learner.rounds import RoundWaiter
+from services.learner.rounds import RoundWaiter, trains_in_background
 from services.learner.service import round_mode
 
 
@@ -86,3 +86,14 @@ def test_evaluations_are_gathered_per_snapshot_even_when_reports_interleave():
     assert rec == {"env_steps": 500, "success_rate": 0.5, "mean_return": 15.0, "policy_version": 3, "episodes": 2}
     assert agg.add(1000, 70.0, True, 5)["mean_return"] == 60.0
     assert agg.buffer == {}
+
+
+def test_rounds_train_in_the_background_where_the_setting_and_the_round_mode_say():
+    # auto: people and VLMs (async rounds) in the background, the scripted lockstep (sync) inline
+    assert trains_in_background("auto", "async", first_round=False)
+    assert not trains_in_background("auto", "sync", first_round=False)
+    assert trains_in_background("background", "sync", first_round=False)
+    assert not trains_in_background("inline", "async", first_round=False)
+    # the first round never: nothing can update before it
+    assert not any(trains_in_background(s, m, first_round=True)
+                   for s in ("auto", "background", "inline") for m in ("sync", "async"))

@@ -226,7 +226,7 @@ def test_an_actor_with_several_envs_feeds_the_learner_and_keeps_the_ratio(tmp_pa
 def test_reward_rounds_train_on_their_own_thread_while_sac_and_the_actors_go_on(tmp_path):
     # Lockstep credits (one 20-step segment of slack): an actor only steps on while updates are made.
     # Rounds made slow on purpose (two pairs a minibatch, 30 epochs) so each spans many env steps.
-    conf = write_config(tmp_path / "c.toml", steps=1400, slack=20, label_timeout=30)
+    conf = write_config(tmp_path / "c.toml", steps=1400, slack=20, label_timeout=30, reward_training="background")
     la = Launcher(str(conf), tmp_path / "up", 1, 1400, extra_env={"MUJOCO_GL": "egl"},
                   overrides=["reward.batch_size=2", "reward.epochs=30", "reward.early_stop_acc=1.0"])
     assert la.run(display=False, max_wall_s=300) == 0

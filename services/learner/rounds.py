@@ -77,3 +77,9 @@ class RoundWaiter:
         """A sync round closed with no label at all to learn from: ask again soon."""
         self.round = None
         self.retry_at = now + retry_s
+
+
+def trains_in_background(setting: str, mode: RoundMode, first_round: bool) -> bool:
+    """Whether a round trains on its own thread (learner.reward_training): never the first (nothing
+    can update before it); "auto" does so only for async rounds, whose labels trickle in anyway."""
+    return not first_round and (setting == "background" or (setting == "auto" and mode == "async"))

@@ -38,7 +38,7 @@ from services.config import ServiceConfig
 from services.learner.credits import CreditLimiter
 from services.learner.evals import EvalAggregator
 from services.learner.recovery import LabelFetcher, Recovery
-from services.learner.rounds import RoundMode, RoundWaiter
+from services.learner.rounds import RoundMode, RoundWaiter, trains_in_background
 from trend_core.demos import load_demos
 from trend_core.envs import task_spec
 from trend_core.evaluation import evaluate, scheduled_eval_env, summary
@@ -479,8 +479,7 @@ class LearnerService:
             w.skipped(now)
             self.run.log("reward_skipped", env_steps=lrn.env_steps, abandoned=abandoned)
             return
-        # Nothing learns before the first reward: that round runs inline, whatever the setting.
-        background = self.cfg.learner.reward_training == "background" and lrn.reward_rounds > 0
+        background = trains_in_background(self.cfg.learner.reward_training, w.mode, lrn.reward_rounds == 0)
         train = lrn.start_reward(background=background)
         record = {"abandoned": abandoned, "started_at": lrn.env_steps, **w.trained(now, len(lrn.pending))}
         t0 = time.perf_counter()
