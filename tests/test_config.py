@@ -60,10 +60,13 @@ def test_cli_stops_at_start_naming_the_key(tmp_path, capsys, monkeypatch):
 def test_shipped_configs_all_validate():
     from pathlib import Path
 
+    from services.config import load_service_config
+
+    # Every command (trend train, trend up, each service) reads a config file with the service schema.
     files = sorted(Path(__file__).resolve().parents[1].joinpath("configs").glob("*.toml"))
     assert files
     for f in files:
-        load_config(f, environ={})
+        load_service_config(f, environ={})
 
 
 @pytest.mark.parametrize("where", ["toml", "environment", "--set"])
