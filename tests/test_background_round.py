@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.segment_helpers import random_segment
 from trend_core.config import load_config
 from trend_core.learner import TrendLearner
 from trend_core.segments import Segment
@@ -27,10 +28,7 @@ def _learner(reinit: bool = False) -> TrendLearner:
 
 
 def _segment(rng: np.random.Generator, episode: int) -> Segment:
-    return Segment(obs=rng.normal(size=(H + 1, OBS)).astype(np.float32),
-                   actions=rng.uniform(-1, 1, (H, ACT)).astype(np.float32),
-                   rewards=rng.normal(size=H).astype(np.float32), successes=np.zeros(H, bool),
-                   terminals=np.zeros(H, bool), episode=episode)
+    return random_segment(rng, episode, H, OBS, ACT)
 
 
 def _ask_and_label(lrn: TrendLearner, rng: np.random.Generator, episodes: range) -> None:

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from tests.segment_helpers import random_segment
 from trend_core.config import load_config
 from trend_core.learner import TrendLearner
 from trend_core.segments import Segment
@@ -21,10 +22,7 @@ def _learner(normalize: str, pessimism: float = 0.0) -> TrendLearner:
 
 
 def _segment(rng: np.random.Generator, episode: int) -> Segment:
-    return Segment(obs=rng.normal(size=(H + 1, OBS)).astype(np.float32),
-                   actions=rng.uniform(-1, 1, (H, ACT)).astype(np.float32),
-                   rewards=rng.normal(size=H).astype(np.float32), successes=np.zeros(H, bool),
-                   terminals=np.zeros(H, bool), episode=episode)
+    return random_segment(rng, episode, H, OBS, ACT)
 
 
 def _one_round(lrn: TrendLearner, rng: np.random.Generator) -> None:
