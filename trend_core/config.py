@@ -85,6 +85,13 @@ class RewardConfig(_Section):
     # on (nearly) every label before small-loss selection narrows again: labels that contradict what
     # the models believe get a hearing every round instead of only in the run's first epochs.
     rewarm_each_round: bool = False
+    # Beyond the paper (0: off): a cap on a carried round's training, in pair visits per model
+    # (epochs x labels). Such a round trains min(epochs, max(1, round(max_round_pairs / labels)))
+    # epochs over all labels: models carried across rounds already fit the older labels, and ten
+    # epochs over every label each round make a run's reward training grow with rounds squared
+    # (~80 of a TREND run's ~140 CPU minutes in fp32 on a CPU without bf16 units). Fresh models
+    # (the first round, reinit_each_round, reinit_every) always train the full reward.epochs.
+    max_round_pairs: int = Field(0, ge=0)
 
 
 class RimeConfig(_Section):

@@ -134,7 +134,7 @@ class RewardTrainer:
                   early_stop_acc: float | None = None) -> RoundStats:
         """A round's epochs. Reads ``data`` and writes only this trainer and its ensemble, and draws
         nothing from torch's global RNG: it may run on a thread of its own."""
-        epochs = self.cfg.epochs if epochs is None else epochs
+        epochs = self.round_epochs(len(data), fresh) if epochs is None else epochs
         early = self.cfg.early_stop_acc if early_stop_acc is None else early_stop_acc
         stats = RoundStats(labels=len(data))
         for epoch in range(epochs):
@@ -155,6 +155,15 @@ class RewardTrainer:
         valid = [c for c in stats.epoch_clean_ratio if c == c]
         stats.clean_ratio = float(np.mean(valid)) if valid else float("nan")
         return stats
+
+    def round_epochs(self, labels: int, fresh: bool) -> int:
+        """Epochs of a round on ``labels`` pairs: reward.epochs, or for carried models under
+        reward.max_round_pairs as many whole passes as fit that many pair visits (at least one).
+        Models that have not trained yet (a run's first round) count as fresh."""
+        cap = self.cfg.max_round_pairs
+        if fresh or self.epochs_done == 0 or not cap or labels == 0:
+            return self.cfg.epochs
+        return min(self.cfg.epochs, max(1, round(cap / labels)))
 
     def fresh_round(self) -> bool:
         """Whether this round (``self.rounds``, counted from 1) starts from fresh models: every round

@@ -1,0 +1,54 @@
+"""reward.max_round_pairs: carried rounds train as many whole epochs as fit the cap; fresh models
+always train reward.epochs."""
+
+import numpy as np
+import torch
+
+from trend_core.config import RewardConfig, SelectionConfig
+from trend_core.reward import RewardEnsemble
+from trend_core.reward_training import PreferenceDataset, RewardTrainer
+
+OBS, ACT, H = 5, 2, 8
+
+
+def _data(n: int, seed: int = 0) -> PreferenceDataset:
+    rng = np.random.default_rng(seed)
+    d = PreferenceDataset(OBS, ACT, H, n)
+    obs = rng.normal(size=(n, 2, H, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (n, 2, H, ACT)).astype(np.float32)
+    y = (obs[:, 1, :, 0].sum(1) > obs[:, 0, :, 0].sum(1)).astype(np.float32)
+    d.add(obs, act, y, y)
+    return d
+
+
+def _trainer(cap: int, **reward) -> RewardTrainer:
+    cfg = RewardConfig(hidden=16, batch_size=16, epochs=6, early_stop_acc=1.0, max_round_pairs=cap, **reward)
+    ens = RewardEnsemble(OBS, ACT, 3, 16, 2, seed=0)
+    return RewardTrainer(ens, cfg, SelectionConfig(method="tri"), torch.device("cpu"), seed=0)
+
+
+def test_carried_rounds_train_the_whole_epochs_that_fit_the_cap():
+    t = _trainer(cap=100)
+    assert t.train_round(_data(40)).epochs == 6  # the first round: fresh models, every epoch
+    assert t.train_round(_data(40)).epochs == 2  # 100 / 40 -> 2 epochs
+    assert t.train_round(_data(60)).epochs == 2  # 100 / 60 -> 2
+    assert t.train_round(_data(150)).epochs == 1  # more labels than the cap: one pass, never zero
+    assert t.epochs_done == 6 + 2 + 2 + 1
+
+
+def test_fresh_models_and_no_cap_train_every_epoch():
+    data = _data(40)
+    for t in (_trainer(cap=100, reinit_each_round=True), _trainer(cap=0)):
+        assert [t.train_round(data).epochs for _ in range(3)] == [6, 6, 6]
+    every_other = _trainer(cap=100, reinit_every=2)
+    assert [every_other.train_round(data).epochs for _ in range(4)] == [6, 2, 6, 2]
+
+
+def test_a_cap_above_every_round_changes_nothing():
+    data = _data(40)
+    capped, plain = _trainer(cap=10_000), _trainer(cap=0)
+    for t in (capped, plain):
+        t.train_round(data)
+        t.train_round(data)
+    for a, b in zip(capped.ensemble.parameters(), plain.ensemble.parameters(), strict=True):
+        assert torch.equal(a, b)
