@@ -58,11 +58,14 @@ CPU_20K = ["train.torch_threads=1", "train.eval_every=2500", "sac.seed_steps=500
 
 CALIB = [*CPU_20K, "train.eval_every=5000", "train.checkpoint_every=10000", "train.checkpoint_keep=10"]
 
-CPU_PROTOCOL = [*CALIB, "query.interval_steps=2500", "query.per_round=100", "query.budget=4000",
-                "reward.epochs=10", "selection.keep_rate_warmup_epochs=5", "reward.reinit_each_round=false",
-                "sac.critic_layernorm=true", "bc.prior_weight=1", "bc.prior_weight_end=0.1",
-                "bc.prior_decay_steps=30000", "bc.q_normalize=true", "bc.q_scale=std"]
+CPU_PROTOCOL_UNCAPPED = [*CALIB, "query.interval_steps=2500", "query.per_round=100", "query.budget=4000",
+                         "reward.epochs=10", "selection.keep_rate_warmup_epochs=5", "reward.reinit_each_round=false",
+                         "sac.critic_layernorm=true", "bc.prior_weight=1", "bc.prior_weight_end=0.1",
+                         "bc.prior_decay_steps=30000", "bc.q_normalize=true", "bc.q_scale=std"]
 FP32 = ["sac.bf16=false", "reward.bf16=false"]
+# Carried rounds train at most 5,000 pair visits a model (10 epochs up to 500 labels, then fewer, down
+# to one pass over 3,800): 0.24x the reward training of 10 epochs over every label every round.
+CPU_PROTOCOL = [*CPU_PROTOCOL_UNCAPPED, "reward.max_round_pairs=5000"]
 
 PROTOCOLS = {
     # 2-core CPU, the earlier protocol: Button-Press, eps 0.4, 1 demo, 20k env steps. The first 5k act
@@ -87,15 +90,21 @@ PROTOCOLS = {
     # its spread). Q-filtered BC failed here: after BC pretraining the policy's mean action sits at the
     # critic's local maximum, so the filter dropped every demo row and success fell to 0%.
     # In fp32: bf16 autocast paid only on CPUs with bf16 units (AMX), and ran 6x slower than fp32 on
-    # one without them, so a protocol in bf16 could only be run on some machines.
+    # one without them, so a protocol in bf16 could only be run on some machines. Carried reward
+    # rounds capped at 5,000 pair visits (reward.max_round_pairs): on seed 0 the same clean ratio and
+    # r_hat-true correlation as 10 epochs over every label, in 53 min instead of ~95.
     "cpu": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
             "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"], "steps": 100_000,
             "parallel": 2, "final_episodes": 100, "set": [*CPU_PROTOCOL, *FP32]},
-    # The same in bf16 autocast (protocol-base.toml's setting), as its first runs were made on a CPU
-    # with AMX (bench/results/learn_cpu-bf16.json).
+    # Its first runs: bf16 autocast (protocol-base.toml's setting) on a CPU with AMX, 10 epochs over
+    # every label every round (bench/results/learn_cpu-bf16.json).
     "cpu-bf16": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
                  "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
-                 "steps": 100_000, "parallel": 2, "final_episodes": 100, "set": CPU_PROTOCOL},
+                 "steps": 100_000, "parallel": 2, "final_episodes": 100, "set": CPU_PROTOCOL_UNCAPPED},
+    # fp32, 10 epochs over every label every round: the screen of reward.max_round_pairs' baseline.
+    "cpu-uncapped": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+                     "seeds": [0], "methods": ["trend"], "steps": 100_000, "parallel": 2, "final_episodes": 100,
+                     "set": [*CPU_PROTOCOL_UNCAPPED, *FP32]},
     # The protocol before it (20 epochs, 400 queries every 10k, fresh models, the paper's BC term).
     "cpu-e20": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
                 "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc"], "steps": 100_000,
