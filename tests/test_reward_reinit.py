@@ -1,8 +1,8 @@
 """reward.reinit_each_round: every round starts from fresh, seeded models; the warm-up restarts."""
 
-import numpy as np
 import torch
 
+from tests.segment_helpers import labelled_pairs
 from trend_core.config import RewardConfig, SelectionConfig
 from trend_core.reward import RewardEnsemble
 from trend_core.reward_training import PreferenceDataset, RewardTrainer
@@ -11,13 +11,7 @@ OBS, ACT, H = 5, 2, 8
 
 
 def _data(n: int = 64, seed: int = 0) -> PreferenceDataset:
-    rng = np.random.default_rng(seed)
-    d = PreferenceDataset(OBS, ACT, H, n)
-    obs = rng.normal(size=(n, 2, H, OBS)).astype(np.float32)
-    act = rng.uniform(-1, 1, (n, 2, H, ACT)).astype(np.float32)
-    y = (obs[:, 1, :, 0].sum(1) > obs[:, 0, :, 0].sum(1)).astype(np.float32)
-    d.add(obs, act, y, y)
-    return d
+    return labelled_pairs(n, OBS, ACT, H, seed)
 
 
 def _trainer(reinit: bool, warmup: int = 0) -> RewardTrainer:
