@@ -89,7 +89,7 @@ class RewardConfig(_Section):
     # (epochs x labels). Such a round trains min(epochs, max(1, round(max_round_pairs / labels)))
     # epochs over all labels: models carried across rounds already fit the older labels, and ten
     # epochs over every label each round make a run's reward training grow with rounds squared
-    # (~80 of a TREND run's ~140 CPU minutes in fp32 on a CPU without bf16 units). Fresh models
+    # (a CPU-protocol TREND run took 93 min uncapped, 53 min capped at 5,000, side by side). Fresh models
     # (the first round, reinit_each_round, reinit_every) always train the full reward.epochs.
     max_round_pairs: int = Field(0, ge=0)
 
