@@ -46,3 +46,27 @@ def test_a_cap_above_every_round_changes_nothing():
         t.train_round(data)
     for a, b in zip(capped.ensemble.parameters(), plain.ensemble.parameters(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_trend_train_caps_its_carried_rounds(tmp_path):
+    """The key reaches the process that trains: a small `trend train` run logs capped rounds."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    sets = ["train.torch_threads=1", "env.episode_length=100", "train.eval_every=1000", "train.eval_episodes=1",
+            "sac.seed_steps=200", "query.interval_steps=200", "query.per_round=20", "bc.pretrain_steps=50",
+            "sac.batch_size=32", "sac.compile=false", "reward.compile=false", "reward.epochs=4",
+            "reward.max_round_pairs=40", "reward.reinit_each_round=false", "reward.early_stop_acc=1.0",
+            "train.checkpoint_every=100000"]
+    args = [sys.executable, "-m", "services.cli", "train", "-c", str(root / "configs/protocol-base.toml"),
+            "--run-dir", str(tmp_path / "run"), "--steps", "800", "--no-progress"]
+    for s in sets:
+        args += ["--set", s]
+    subprocess.run(args, cwd=root, check=True, capture_output=True, timeout=600)
+    rounds = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+              if json.loads(line)["kind"] == "reward"]
+    # 20, 40, 60 labels: the first round fresh (4 epochs), then round(40/40) = 1, round(40/60) = 1
+    assert [r["reward_epochs"] for r in rounds[:3]] == [4, 1, 1]
