@@ -162,6 +162,11 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
     if done["rc"] == 0 and checkpoint_curve and final_episodes and "reeval_curve" not in done:
         done["reeval_curve"] = checkpoint_reevals(run_dir, final_episodes)
         record_path.write_text(json.dumps(done, indent=1))
+    averaged = (done.get("config") or {}).get("sac", {}).get("actor_avg_tau", 0) > 0
+    if done["rc"] == 0 and checkpoint_curve and final_episodes and averaged and "reeval_curve_online" not in done:
+        # The run evaluates its averaged actor; the online one's curve beside it says what averaging did.
+        done["reeval_curve_online"] = checkpoint_reevals(run_dir, final_episodes, online=True)
+        record_path.write_text(json.dumps(done, indent=1))
     return {"method": method, "task": task, "eps": eps, "seed": seed, "run_dir": str(run_dir), **done}
 
 
@@ -219,9 +224,10 @@ def method_extras(method: str, sets: list[str]) -> list[str]:
     return [f"reward.lr_warmup_labels={max(1, budget // 3)}", "reward.early_stop_on=selected"]
 
 
-def _trend_eval(ckpts: list[Path], episodes: int) -> list[dict]:
+def _trend_eval(ckpts: list[Path], episodes: int, online: bool = False) -> list[dict]:
     res = subprocess.run([sys.executable, "-m", "services.cli", "eval", *map(str, ckpts), "--episodes", str(episodes),
-                          "--threads", "1"], cwd=ROOT, capture_output=True, text=True)
+                          "--threads", "1", *(["--online-actor"] if online else [])],
+                         cwd=ROOT, capture_output=True, text=True)
     if res.returncode != 0:
         print(f"trend eval failed on {ckpts}: {res.stderr.strip()[-500:]}", file=sys.stderr)
         return []
@@ -238,12 +244,13 @@ def final_reeval(run_dir: Path, episodes: int) -> float | None:
     return float(out[-1]["success_rate"]) if out else None
 
 
-def checkpoint_reevals(run_dir: Path, episodes: int) -> list[list[float]]:
+def checkpoint_reevals(run_dir: Path, episodes: int, online: bool = False) -> list[list[float]]:
     """[env steps, success] of every kept checkpoint on ``episodes`` fresh episodes: what the same run
     would have ended at with a smaller budget (the runs are deterministic, so a shorter run is the
-    prefix of a longer one) - the oracle's calibration curve."""
+    prefix of a longer one) - the oracle's calibration curve. ``online``: the online actor's, where
+    the run evaluates an averaged one."""
     ckpts = sorted((run_dir / "checkpoints").glob("ckpt_*.pt"))
-    return [[int(r["env_steps"]), float(r["success_rate"])] for r in _trend_eval(ckpts, episodes)]
+    return [[int(r["env_steps"]), float(r["success_rate"])] for r in _trend_eval(ckpts, episodes, online)]
 
 
 def _mean(values) -> float | None:

@@ -162,7 +162,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 res = record_policy_video(ck, args.video, episodes, args.seed, args.fps, args.size)
                 res = {k: v for k, v in res.items() if k != "provenance"}
             else:
-                res = evaluate_checkpoint(ck, episodes, args.seed)
+                res = evaluate_checkpoint(ck, episodes, args.seed, online=args.online_actor)
         except (KeyError, TypeError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
             print(f"trend eval: {ck} is not a TREND checkpoint ({type(e).__name__}: {e})", file=sys.stderr)
             return 2
@@ -285,6 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, help="episodes (default 50; 2 with --video)")
     ev.add_argument("--seed", type=int, help="eval env seed (default: run seed + 2,000,003, unused by the run)")
     ev.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ev.add_argument("--online-actor", action="store_true",
+                    help="evaluate the online actor where the run evaluates an averaged one (sac.actor_avg_tau)")
     ev.add_argument("--video", metavar="OUT.mp4", help="render the episodes to this MP4 (+ OUT.json: success, return)")
     ev.add_argument("--fps", type=int, default=20, help="video frame rate")
     ev.add_argument("--size", type=int, help="video frame size in pixels (default: env.render_width x height)")

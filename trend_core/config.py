@@ -187,6 +187,13 @@ class SACConfig(_Section):
     # untrained, and an actor that ascends it leaves the BC-pretrained policy within a few thousand
     # updates (true returns fell from ~420 to ~60 on the learned and the true reward alike).
     actor_delay_updates: int = Field(0, ge=0)
+    # Beyond the paper (0: off): a Polyak average of the actor's weights, avg <- avg + tau (actor - avg)
+    # after every actor step, started from the BC-pretrained actor. It is the evaluated and deployed
+    # policy (the runs' evaluations, checkpoints' re-evaluations, `trend eval`); the online actor
+    # still explores. Once a policy has found the task it can lose it again within ~10k updates
+    # (the oracle without the BC prior: 100% at 60k, 50% at 80k); the average moves a step only as
+    # far as the recent updates agree.
+    actor_avg_tau: float = Field(0.0, ge=0, le=1)
 
     @model_validator(mode="after")
     def _log_std_order(self) -> SACConfig:
@@ -241,6 +248,12 @@ class BCConfig(_Section):
     prior_release_at: int | None = Field(None, ge=0)
     prior_release_steps: int = Field(20_000, ge=1)
     prior_release_to: float = Field(0.0, ge=0)  # the weight the release ends at
+    # Beyond the paper: what the prior term pulls the policy towards. "bc": the frozen BC-pretrained
+    # policy, so a floor caps how far the policy may ever move (the oracle at ~81% under a 0.1 floor).
+    # "averaged": sac.actor_avg_tau's averaged actor, which starts at the BC policy and follows the
+    # policy slowly, so the term limits how fast the policy moves (slower than r_hat's next labels can
+    # correct it) instead of where it may go.
+    prior_anchor: Literal["bc", "averaged"] = "bc"
 
 
 class TrainConfig(_Section):
@@ -287,6 +300,12 @@ class TrendConfig(_Section):
     sac: SACConfig = SACConfig()
     bc: BCConfig = BCConfig()
     train: TrainConfig = TrainConfig()
+
+    @model_validator(mode="after")
+    def _anchor_needs_average(self) -> TrendConfig:
+        if self.bc.prior_anchor == "averaged" and self.sac.actor_avg_tau == 0:
+            raise ValueError("bc.prior_anchor = 'averaged' needs sac.actor_avg_tau > 0 (the averaged actor)")
+        return self
 
     @property
     def num_demos(self) -> int:

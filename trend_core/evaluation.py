@@ -68,8 +68,9 @@ def summary(res: dict) -> dict[str, float]:
     return {k: v for k, v in res.items() if k not in ("successes", "returns")}
 
 
-def load_policy(path: str | Path) -> tuple[TrendConfig, TrendLearner, dict]:
-    """A checkpoint's config and policy (from `trend train` or the learner service), on the CPU."""
+def load_policy(path: str | Path, online: bool = False) -> tuple[TrendConfig, TrendLearner, dict]:
+    """A checkpoint's config and policy (from `trend train` or the learner service), on the CPU.
+    ``online``: the online actor even where the run evaluates an averaged one (sac.actor_avg_tau)."""
     ck = RunFolder.load_checkpoint(Path(path))
     # Service checkpoints carry their own sections (bus, http, ...) and may carry provenance; the
     # policy needs only the core's.
@@ -77,14 +78,18 @@ def load_policy(path: str | Path) -> tuple[TrendConfig, TrendLearner, dict]:
     spec = task_spec(cfg.env.task)
     learner = TrendLearner(cfg, spec.obs_dim, spec.act_dim, None, torch.device("cpu"))
     learner.sac.load_state_dict(ck["learner"]["sac"])
+    if online:
+        learner.sac.actor_avg = None
     return cfg, learner, ck
 
 
-def evaluate_checkpoint(path: str | Path, episodes: int, seed: int | None = None) -> dict[str, float]:
+def evaluate_checkpoint(path: str | Path, episodes: int, seed: int | None = None,
+                        online: bool = False) -> dict[str, float]:
     """Re-evaluate a checkpoint's policy (from `trend train` or the learner service) on ``episodes``
     fresh episodes. The default env seed (run seed + 2,000,003) is one neither training nor the run's
-    scheduled evaluations used, so the figure is an independent estimate of the final success."""
-    cfg, learner, ck = load_policy(path)
+    scheduled evaluations used, so the figure is an independent estimate of the final success.
+    ``online``: the online actor, where the run evaluates an averaged one (sac.actor_avg_tau)."""
+    cfg, learner, ck = load_policy(path, online)
     env_seed = eval_seed(cfg) if seed is None else seed
     env = make_env(cfg.env, env_seed)
     try:
@@ -92,7 +97,8 @@ def evaluate_checkpoint(path: str | Path, episodes: int, seed: int | None = None
     finally:
         env.close()
     return {"checkpoint": str(path), "task": cfg.env.task, "env_steps": int(ck["learner"]["counters"]["env_steps"]),
-            "episodes": episodes, "env_seed": env_seed, **res}
+            "episodes": episodes, "env_seed": env_seed,
+            "policy": "averaged" if learner.sac.actor_avg is not None else "online", **res}
 
 
 class EvalClip:

@@ -62,7 +62,7 @@ class TrendLearner:
         self.ensemble = RewardEnsemble(obs_dim, act_dim, rc.ensemble_size, rc.hidden, rc.layers, seed).to(self.device)
         self.reward_trainer = RewardTrainer(self.ensemble, rc, cfg.selection, self.device, seed)
         torch.manual_seed(seed + 1)
-        self.sac = SAC(obs_dim, act_dim, cfg.sac, self.device)
+        self.sac = SAC(obs_dim, act_dim, cfg.sac, self.device, prior_anchor=cfg.bc.prior_anchor)
         self.replay = ReplayBuffer(obs_dim, act_dim, cfg.sac.replay_capacity)
         self.pool = SegmentPool(cfg.query.pool_episodes)
         qc = cfg.query

@@ -115,7 +115,8 @@ def critic_target(reward: torch.Tensor, not_done: torch.Tensor, next_q: torch.Te
 
 
 class SAC:
-    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig, device: torch.device):
+    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig, device: torch.device,
+                 prior_anchor: str = "bc"):
         self.cfg = cfg
         self.device = device
         self.bf16 = use_bf16(cfg.bf16, torch.device(device))
@@ -134,6 +135,13 @@ class SAC:
         self._target_params = list(self.critic_target.parameters())
         self.updates = 0
         self.prior: Actor | None = None  # the frozen BC policy (bc.prior_weight), set by snapshot_prior
+        # sac.actor_avg_tau: the Polyak-averaged actor, the evaluated policy (synced after BC pretraining)
+        self.actor_avg: Actor | None = None
+        if cfg.actor_avg_tau > 0:
+            self.actor_avg = copy.deepcopy(self.actor).requires_grad_(False)
+            self._actor_params = list(self.actor.parameters())
+            self._avg_params = list(self.actor_avg.parameters())
+        self.prior_anchor = prior_anchor  # bc.prior_anchor: what the prior term pulls towards
         # The two loss graphs, compiled where sac.compile asks and torch can (kernels.MaybeCompiled).
         # Inductor's own RNG would draw different noise from eager's: fallback_random keeps torch's.
         # Dynamic in the batch dimension only (alpha(t) moves rows between the replay and demo parts;
@@ -155,6 +163,21 @@ class SAC:
         """Freeze a copy of the actor as it is now (after BC pretraining) as the prior policy."""
         self.prior = copy.deepcopy(self.actor).requires_grad_(False)
 
+    def sync_average(self) -> None:
+        """Restart the averaged actor at the actor's weights (after BC pretraining)."""
+        if self.actor_avg is not None:
+            self.actor_avg.load_state_dict(self.actor.state_dict())
+
+    @property
+    def anchor(self) -> Actor | None:
+        """The policy the prior term pulls towards (bc.prior_anchor), None where there is none."""
+        return self.actor_avg if self.prior_anchor == "averaged" else self.prior
+
+    @property
+    def eval_actor(self) -> Actor:
+        """The evaluated and deployed policy: the averaged actor where sac.actor_avg_tau keeps one."""
+        return self.actor if self.actor_avg is None else self.actor_avg
+
     @property
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.exp()
@@ -167,7 +190,8 @@ class SAC:
     @torch.no_grad()
     def act(self, obs, deterministic: bool = False):
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
-        a = self.actor.mean_action(o) if deterministic else self.actor.sample(o)[0]
+        # Deterministic actions are the evaluated policy's; sampled ones explore with the online actor.
+        a = self.eval_actor.mean_action(o) if deterministic else self.actor.sample(o)[0]
         return a.squeeze(0).cpu().numpy()
 
     def _critic_loss(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor, reward: torch.Tensor,
@@ -211,7 +235,7 @@ class SAC:
                     out["bc_kept"] = keep.mean()
             if use_prior:
                 with torch.no_grad():
-                    prior_a = self.prior.mean_action(actor_obs)
+                    prior_a = self.anchor.mean_action(actor_obs)
                 l_prior = ((mean_a - prior_a) ** 2).sum(-1).mean().float()
                 total = total + prior_weight * l_prior
                 out["prior_loss"] = l_prior.detach()
@@ -246,12 +270,15 @@ class SAC:
             out = self._actor_loss_fn(actor_obs, bc_obs if use_bc else None, bc_act if use_bc else None, alpha,
                                       torch.tensor(float(lambda_bc), device=self.device),
                                       torch.tensor(float(prior_weight), device=self.device), q_normalize,
-                                      filter_bc and use_bc, prior_weight > 0 and self.prior is not None,
+                                      filter_bc and use_bc, prior_weight > 0 and self.anchor is not None,
                                       q_scale == "std")
             self.actor_opt.zero_grad(set_to_none=True)
             out.pop("total").backward()
             self.critic.requires_grad_(True)
             self.actor_opt.step()
+            if self.actor_avg is not None:
+                with torch.no_grad():
+                    torch._foreach_lerp_(self._avg_params, self._actor_params, cfg.actor_avg_tau)
             logp = out.pop("logp")
             alpha_loss = (self.alpha * (-logp - self.target_entropy)).mean()
             self.alpha_opt.zero_grad(set_to_none=True)
@@ -280,6 +307,7 @@ class SAC:
             losses.append(float(loss.detach()))
             if progress is not None:
                 progress(1, loss=losses[-1])
+        self.sync_average()
         return losses
 
     def state_dict(self) -> dict:
@@ -287,7 +315,8 @@ class SAC:
                 "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
                 "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
                 "alpha_opt": self.alpha_opt.state_dict(), "updates": self.updates,
-                "prior": None if self.prior is None else self.prior.state_dict()}
+                "prior": None if self.prior is None else self.prior.state_dict(),
+                "actor_avg": None if self.actor_avg is None else self.actor_avg.state_dict()}
 
     def load_state_dict(self, s: dict) -> None:
         self.actor.load_state_dict(s["actor"])
@@ -302,6 +331,8 @@ class SAC:
         if s.get("prior") is not None:  # (checkpoints from before bc.prior_weight have none)
             self.snapshot_prior()
             self.prior.load_state_dict(s["prior"])
+        if self.actor_avg is not None:  # a checkpoint without one (averaging newly on): start at the actor
+            self.actor_avg.load_state_dict(s.get("actor_avg") or s["actor"])
 
 
 class NumpyPolicy:
