@@ -15,7 +15,7 @@ from tests.svc_helpers import write_config
 from trend_core.sac import Actor
 
 
-def _snapshot(cfg, version: int, incarnation: int, fill: float) -> bytes:
+def _weights(cfg, fill: float) -> bytes:
     sc = cfg.sac
     net = Actor(39, 4, sc.hidden, sc.layers, sc.log_std_min, sc.log_std_max)
     with torch.no_grad():
@@ -23,8 +23,13 @@ def _snapshot(cfg, version: int, incarnation: int, fill: float) -> bytes:
             p.fill_(fill)
     buf = io.BytesIO()
     torch.save(net.state_dict(), buf)
+    return buf.getvalue()
+
+
+def _snapshot(cfg, version: int, incarnation: int, fill: float, eval_fill: float | None = None) -> bytes:
     return pb.PolicySnapshot(run=cfg.run, version=version, env_steps=min(version * 10, 2**64 - 1),
-                             weights=buf.getvalue(), task=cfg.env.task, incarnation=incarnation).SerializeToString()
+                             weights=_weights(cfg, fill), task=cfg.env.task, incarnation=incarnation,
+                             eval_weights=b"" if eval_fill is None else _weights(cfg, eval_fill)).SerializeToString()
 
 
 def _weight(actor: ActorService) -> float:
@@ -68,3 +73,15 @@ def test_weights_that_are_not_finite_are_dropped(tmp_path):
     actor._adopt(_snapshot(cfg, 6, incarnation=1, fill=float("nan")))
     assert actor.drops.snapshot() == {"policy:non_finite": 1}
     assert (actor.version, _weight(actor)) == (5, 0.1)
+
+
+def test_eval_actors_score_the_evaluated_policy_and_explorers_act_with_the_online_one(tmp_path):
+    # A learner with sac.actor_avg_tau sends its averaged actor beside the acting one.
+    cfg = load_service_config(write_config(tmp_path / "c.toml"), environ={})
+    explorer = ActorService(cfg)
+    evaluator = ActorService(cfg.model_copy(update={"actor": cfg.actor.model_copy(update={"role": "eval"})}))
+    for actor in (explorer, evaluator):
+        actor._adopt(_snapshot(cfg, 3, incarnation=1, fill=0.1, eval_fill=0.2))
+    assert (_weight(explorer), _weight(evaluator)) == (0.1, 0.2)
+    evaluator._adopt(_snapshot(cfg, 4, incarnation=1, fill=0.3))  # no averaged actor: the one policy
+    assert _weight(evaluator) == 0.3

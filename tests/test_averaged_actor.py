@@ -149,3 +149,25 @@ def test_a_run_evaluates_its_averaged_actor_and_trend_eval_can_score_the_online_
         assert (ret == pytest.approx(final["mean_return"], abs=1e-9)) == same
     state = RunFolder.load_checkpoint(ckpt)["learner"]["sac"]
     assert state["actor_avg"] is not None and state["prior"] is not None
+
+
+def test_the_learner_publishes_the_averaged_actor_for_eval_actors_only_when_it_keeps_one():
+    import io
+
+    from trend_core.learner import TrendLearner
+
+    for tau in (0.0, 0.1):
+        cfg = TrendConfig.model_validate({"sac": {"hidden": 8, "layers": 1, "actor_avg_tau": tau},
+                                          "reward": {"hidden": 8, "layers": 1}, "train": {"device": "cpu"}})
+        lrn = TrendLearner(cfg, 5, 2)
+        sent = lrn.eval_policy_weights()
+        if tau == 0:
+            assert sent == b""
+            continue
+        with torch.no_grad():
+            for p in lrn.sac.actor_avg.parameters():
+                p.add_(1.0)  # make it differ from the acting actor
+        state = torch.load(io.BytesIO(lrn.eval_policy_weights()), weights_only=True)
+        assert all(torch.equal(state[k], v) for k, v in lrn.sac.actor_avg.state_dict().items())
+        acting = torch.load(io.BytesIO(lrn.policy_weights()[1]), weights_only=True)
+        assert not torch.equal(acting["net.0.weight"], state["net.0.weight"])

@@ -365,9 +365,12 @@ class TrendLearner:
 
     def policy_weights(self) -> tuple[int, bytes]:
         """(version, serialized actor state_dict) for actors."""
-        buf = io.BytesIO()
-        torch.save({k: v.detach().cpu() for k, v in self.sac.actor.state_dict().items()}, buf)
-        return self.policy_version, buf.getvalue()
+        return self.policy_version, _serialise(self.sac.actor)
+
+    def eval_policy_weights(self) -> bytes:
+        """The evaluated policy's serialized state_dict where it is not the acting actor (the averaged
+        actor of sac.actor_avg_tau); empty otherwise."""
+        return b"" if self.sac.actor_avg is None else _serialise(self.sac.actor_avg)
 
     def bump_policy_version(self) -> int:
         self.policy_version += 1
@@ -406,3 +409,9 @@ class TrendLearner:
         self.reward_norm = tuple(s.get("reward_norm", (0.0, 1.0)))
         if self.learning_from is None and self.reward_rounds > 0:  # a checkpoint from before the ledger
             self.learning_from = self.env_steps
+
+
+def _serialise(module: torch.nn.Module) -> bytes:
+    buf = io.BytesIO()
+    torch.save({k: v.detach().cpu() for k, v in module.state_dict().items()}, buf)
+    return buf.getvalue()

@@ -99,7 +99,9 @@ class ActorService:
                         return
                 elif snap.incarnation != self.learner_incarnation:
                     return
-            state = torch.load(io.BytesIO(snap.weights), weights_only=True)  # tensors only: safe
+            # Eval actors score the evaluated policy (the averaged actor, where the learner keeps one).
+            weights = snap.eval_weights if self.role == "eval" and snap.eval_weights else snap.weights
+            state = torch.load(io.BytesIO(weights), weights_only=True)  # tensors only: safe
             self.policy.load_state_dict(state)  # validates names and shapes against our network
             if not all(bool(torch.isfinite(v).all()) for v in state.values()):
                 raise BadMessage("non_finite", "policy weights")

@@ -93,20 +93,22 @@ class Segment(_message.Message):
     def __init__(self, run: _Optional[str] = ..., actor: _Optional[str] = ..., episode: _Optional[int] = ..., t0: _Optional[int] = ..., policy_version: _Optional[int] = ..., task: _Optional[str] = ..., steps: _Optional[_Union[Steps, _Mapping]] = ..., physics: _Optional[_Union[Physics, _Mapping]] = ..., obs: _Optional[_Union[Array, _Mapping]] = ..., actions: _Optional[_Union[Array, _Mapping]] = ..., rewards: _Optional[_Union[Array, _Mapping]] = ..., successes: _Optional[_Union[Array, _Mapping]] = ..., terminals: _Optional[_Union[Array, _Mapping]] = ..., episode_end: bool = ..., seq: _Optional[int] = ...) -> None: ...
 
 class PolicySnapshot(_message.Message):
-    __slots__ = ("run", "version", "env_steps", "weights", "task", "incarnation")
+    __slots__ = ("run", "version", "env_steps", "weights", "task", "incarnation", "eval_weights")
     RUN_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
     WEIGHTS_FIELD_NUMBER: _ClassVar[int]
     TASK_FIELD_NUMBER: _ClassVar[int]
     INCARNATION_FIELD_NUMBER: _ClassVar[int]
+    EVAL_WEIGHTS_FIELD_NUMBER: _ClassVar[int]
     run: str
     version: int
     env_steps: int
     weights: bytes
     task: str
     incarnation: int
-    def __init__(self, run: _Optional[str] = ..., version: _Optional[int] = ..., env_steps: _Optional[int] = ..., weights: _Optional[bytes] = ..., task: _Optional[str] = ..., incarnation: _Optional[int] = ...) -> None: ...
+    eval_weights: bytes
+    def __init__(self, run: _Optional[str] = ..., version: _Optional[int] = ..., env_steps: _Optional[int] = ..., weights: _Optional[bytes] = ..., task: _Optional[str] = ..., incarnation: _Optional[int] = ..., eval_weights: _Optional[bytes] = ...) -> None: ...
 
 class Control(_message.Message):
     __slots__ = ("run", "granted_steps", "stop", "learner_env_steps", "received_steps", "incarnation")

@@ -435,7 +435,8 @@ class LearnerService:
     def _publish_policy(self) -> None:
         version, weights = self.learner.policy_weights()
         snap = pb.PolicySnapshot(run=self.cfg.run, version=version, env_steps=self.learner.env_steps,
-                                 weights=weights, task=self.cfg.env.task, incarnation=self.incarnation)
+                                 weights=weights, task=self.cfg.env.task, incarnation=self.incarnation,
+                                 eval_weights=self.learner.eval_policy_weights())
         self._snapshot = snap.SerializeToString()
         self.policy_pub.put(self._snapshot)
         self.last_publish_update = self.learner.sac.updates
