@@ -56,3 +56,14 @@ def test_a_bf16_value_other_than_true_false_or_auto_stops_the_config_naming_the_
     assert load_config(environ={}, overrides={"sac": {"bf16": "auto"}}).sac.bf16 == "auto"
     with pytest.raises(ConfigError, match="sac.bf16"):
         load_config(environ={}, overrides={"sac": {"bf16": "sometimes"}})
+
+
+def test_the_provenance_names_the_instruction_set_the_cpu_kernels_dispatch_to():
+    import torch
+
+    info = device_info("cpu")
+    # The same model name ("AMD EPYC") has come with AVX2 and AVX-512 here, and fp32 bits differ.
+    assert info["isa"] == torch.backends.cpu.get_cpu_capability()
+    needs = {"AVX512": "avx512f", "AVX2": "avx2"}.get(info["isa"])
+    if needs is not None and Path("/proc/cpuinfo").exists():
+        assert needs in _flags_from_proc(), f"torch dispatches {info['isa']} on a CPU without {needs}"

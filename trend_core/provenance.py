@@ -49,7 +49,9 @@ def git_state() -> dict[str, str | bool | None]:
 def device_info(device: str | None = None) -> dict[str, str | bool | None]:
     """The torch device a run computes on, with the accelerator's (or the CPU's) model name, and
     whether it computes bf16 in hardware: one CPU model name covers machines with and without AMX,
-    and their bf16 results (and speed) differ."""
+    and their bf16 results (and speed) differ. On a CPU, `isa` is the vector instruction set torch's
+    kernels dispatch to (AVX2, AVX512, ...): it sets the order of every fp32 reduction, so two machines
+    with the same model name but a different `isa` give different bits for the same seed."""
     info: dict[str, str | bool | None] = {"device": device, "name": None}
     if device and device.startswith("cuda"):
         import torch
@@ -60,7 +62,18 @@ def device_info(device: str | None = None) -> dict[str, str | bool | None]:
     else:
         info["name"] = _cpu_model()
         info["bf16_native"] = cpu_has_native_bf16()
+        info["isa"] = cpu_kernel_isa()
     return info
+
+
+def cpu_kernel_isa() -> str | None:
+    """The instruction set torch's CPU kernels use here (None where torch cannot say)."""
+    import torch
+
+    try:
+        return torch.backends.cpu.get_cpu_capability()
+    except (AttributeError, RuntimeError):
+        return None
 
 
 def cpu_flags() -> frozenset[str]:
