@@ -66,6 +66,7 @@ FP32 = ["sac.bf16=false", "reward.bf16=false"]
 # Carried rounds train at most 5,000 pair visits a model (10 epochs up to 500 labels, then fewer, down
 # to one pass over 3,800): 0.24x the reward training of 10 epochs over every label every round.
 CPU_PROTOCOL = [*CPU_PROTOCOL_UNCAPPED, "reward.max_round_pairs=5000"]
+MOVING_ANCHOR = ["sac.actor_avg_tau=0.0001", "bc.prior_anchor=averaged"]
 
 PROTOCOLS = {
     # 2-core CPU, the earlier protocol: Button-Press, eps 0.4, 1 demo, 20k env steps. The first 5k act
@@ -96,6 +97,15 @@ PROTOCOLS = {
     "cpu": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
             "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"], "steps": 100_000,
             "parallel": 2, "final_episodes": 100, "set": [*CPU_PROTOCOL, *FP32]},
+    # The same with the prior's anchor moving (2026-12-21): a Polyak average of the actor's weights
+    # (sac.actor_avg_tau = 1e-4, ~10k updates) is the evaluated and deployed policy, and the prior's
+    # 0.1 floor pulls towards it instead of the frozen BC policy, so the floor limits how fast the
+    # policy moves, not where it may go. The frozen anchor held the oracle at ~81%; this one let it
+    # end at 100% on seeds 0 and 1 (README, "A moving anchor and an averaged actor").
+    "cpu-anchor": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+                   "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
+                   "steps": 100_000, "parallel": 2, "final_episodes": 100,
+                   "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR]},
     # Its first runs: bf16 autocast (protocol-base.toml's setting) on a CPU with AMX, 10 epochs over
     # every label every round (bench/results/learn_cpu-bf16.json).
     "cpu-bf16": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
