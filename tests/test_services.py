@@ -232,7 +232,9 @@ def test_reward_rounds_train_on_their_own_thread_while_sac_and_the_actors_go_on(
     assert la.run(display=False, max_wall_s=300) == 0
     st = status(la.run_dir)
     rounds = metrics(la.run_dir, "reward")
-    assert st["done"] and st["env_steps"] >= 1400 and len(rounds) >= 4
+    # How many background rounds land in 1,400 steps depends on how fast SAC runs beside them (three on
+    # an AVX-512 CPU, four on an AVX2 one): the inline round and at least two in the background.
+    assert st["done"] and st["env_steps"] >= 1400 and len(rounds) >= 3
     # The first round is inline (nothing learns before it); later ones land env steps after they
     # started, which the actor could only take because SAC went on updating meanwhile.
     assert rounds[0]["env_steps"] == rounds[0]["started_at"]
