@@ -92,6 +92,19 @@ class RewardConfig(_Section):
     # (a CPU-protocol TREND run took 93 min uncapped, 53 min capped at 5,000, side by side). Fresh models
     # (the first round, reinit_each_round, reinit_every) always train the full reward.epochs.
     max_round_pairs: int = Field(0, ge=0)
+    # Beyond the paper (0: off): a carried round first trains recent_epochs extra passes over only
+    # the newest recent_labels labels, then its epochs over all of them. Under max_round_pairs a late
+    # round visits each label about once, so the labels from where the policy has just gone count no
+    # more than those from where it was; with a moving policy the carried models then lag it (a
+    # cpu-anchor screen's r_hat-true correlation fell from 0.86 to 0.45 while the policy moved).
+    recent_labels: int = Field(0, ge=0)
+    recent_epochs: int = Field(0, ge=0)
+
+    @model_validator(mode="after")
+    def _recent_pair(self) -> RewardConfig:
+        if (self.recent_labels > 0) != (self.recent_epochs > 0):
+            raise ValueError("reward.recent_labels and reward.recent_epochs go together: set both > 0, or neither")
+        return self
 
 
 class RimeConfig(_Section):

@@ -75,7 +75,8 @@ class LabelPrefix:
 @dataclass
 class RoundStats:
     labels: int = 0  # pairs the round trained on
-    epochs: int = 0
+    epochs: int = 0  # all passes, recent_epochs included
+    recent_epochs: int = 0  # passes over only the newest labels (reward.recent_labels)
     train_acc: float = 0.0  # ensemble accuracy against the given labels, last epoch
     loss: float = 0.0
     selected_frac: float = 0.0  # share of (model, pair) slots trained on
@@ -137,6 +138,16 @@ class RewardTrainer:
         epochs = self.round_epochs(len(data), fresh) if epochs is None else epochs
         early = self.cfg.early_stop_acc if early_stop_acc is None else early_stop_acc
         stats = RoundStats(labels=len(data))
+        # reward.recent_labels/epochs: carried models first revisit the newest labels (those from
+        # where the policy has just been), then the round's passes over all of them consolidate.
+        recent = min(self.cfg.recent_labels, len(data))
+        if recent and not fresh and self.epochs_done > 0:
+            for _ in range(self.cfg.recent_epochs):
+                ep = self.train_epoch(data, self.epochs_done, start=len(data) - recent)
+                self.selector.end_epoch()
+                self.epochs_done += 1
+                stats.recent_epochs += 1
+                stats.epoch_clean_ratio.append(ep["clean_ratio"])
         for epoch in range(epochs):
             # The selector's warm-up counts epochs over the whole run, not per round: only a
             # model that has not yet learned anything should train on every pair (with fresh
@@ -145,7 +156,7 @@ class RewardTrainer:
             ep = self.train_epoch(data, epoch if fresh or self.cfg.rewarm_each_round else self.epochs_done)
             self.selector.end_epoch()
             self.epochs_done += 1
-            stats.epochs = epoch + 1
+            stats.epochs = stats.recent_epochs + epoch + 1
             stats.train_acc, stats.loss, stats.selected_frac = ep["acc"], ep["loss"], ep["selected_frac"]
             stats.epoch_clean_ratio.append(ep["clean_ratio"])
             # PEBBLE stops on accuracy against the given labels; RIME on the targets it trained on
@@ -209,19 +220,21 @@ class RewardTrainer:
         seen[:, :have] = self._seen
         self._cache, self._seen = grown, seen
 
-    def train_epoch(self, data: PreferenceDataset | LabelPrefix, epoch: int) -> dict[str, float]:
+    def train_epoch(self, data: PreferenceDataset | LabelPrefix, epoch: int, start: int = 0) -> dict[str, float]:
+        """One pass over pairs ``start``..len(data) (indices stay global: the peer cache is per pair)."""
         n, bs, k_models = len(data), self.cfg.batch_size, len(self.ensemble)
         self._grow_cache(n)
-        if n == 0:
+        if n - start <= 0:
             return {"acc": 0.0, "acc_selected": 0.0, "loss": 0.0, "selected_frac": 0.0, "clean_ratio": float("nan")}
-        perms = np.stack([self.rng.permutation(n) for _ in range(k_models)])  # (K, n): each its own order
+        # (K, n - start): each model its own order
+        perms = np.stack([start + self.rng.permutation(n - start) for _ in range(k_models)])
         rows = np.arange(k_models)[:, None]
         dev = self.device
         # loss, correct, total, sel_correct, sel_total, kept, clean, known: summed over the epoch
         sums = torch.zeros(8, device=dev)
         slots = 0
-        for start in range(0, n, bs):
-            idx = perms[:, start:start + bs]  # (K, b): model k's minibatch is row k
+        for first in range(0, n - start, bs):
+            idx = perms[:, first:first + bs]  # (K, b): model k's minibatch is row k
             obs = torch.as_tensor(data.obs[idx], device=dev)
             act = torch.as_tensor(data.act[idx], device=dev)
             y_all = torch.as_tensor(data.y[idx], device=dev)
@@ -269,7 +282,7 @@ class RewardTrainer:
         return {
             "acc": correct / max(total, 1),
             "acc_selected": sel_correct / max(sel_total, 1),  # against the targets trained on
-            "loss": loss / (n * k_models),
+            "loss": loss / ((n - start) * k_models),
             "selected_frac": kept / max(slots, 1),
             "clean_ratio": clean / known if known else float("nan"),
         }
