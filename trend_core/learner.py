@@ -269,7 +269,8 @@ class TrendLearner:
 
     def round_record(self, stats: RoundStats) -> dict[str, float]:
         """The metrics every reward round logs, in `trend train` and in the learner service alike."""
-        return {"reward_epochs": stats.epochs, "reward_acc": stats.train_acc, "reward_loss": stats.loss,
+        return {"reward_epochs": stats.epochs, "reward_recent_epochs": stats.recent_epochs,
+                "reward_acc": stats.train_acc, "reward_loss": stats.loss,
                 "selected_frac": stats.selected_frac, "clean_ratio": stats.clean_ratio,
                 "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
                 "labels_total": stats.labels, **self.reward_quality()}
