@@ -278,8 +278,12 @@ def summarise(run: dict, budgets: list[int]) -> dict:
     steps = np.array([s for s, _ in ev], float)
     succ = np.array([v for _, v in ev], float)
     at = {str(b): float(succ[steps <= b][-1]) if (steps <= b).any() else None for b in budgets}
-    auc = float(np.trapezoid(succ, steps) / (steps[-1] - steps[0])) if len(steps) > 1 else (float(succ[0]) if len(
-        succ) else None)
+    if len(steps) > 1:
+        auc = float(np.trapezoid(succ, steps) / (steps[-1] - steps[0]))
+    else:
+        # One evaluation (BC alone: the policy never changes) is no curve; its level is the
+        # re-evaluated success where there is one, not the in-run figure from a few episodes.
+        auc = run.get("final_reeval", float(succ[0]) if len(succ) else None)
     clean = [c for _, c in data["clean"]]
     clean_le = [c for _, c in data["clean_last_epoch"]]
     rounds = [r for r in _metrics(Path(run["run_dir"])) if r.get("kind") == "reward"]

@@ -52,3 +52,19 @@ def test_a_recorded_config_with_old_names_and_without_newer_options_matches():
     assert learn.recorded_config({"config": old}) == cfg
     old["reward"]["warmup_epochs"] = 3
     assert learn.recorded_config({"config": old}) != cfg
+
+
+def test_a_one_evaluation_run_reports_its_re_evaluated_success_as_its_auc():
+    """BC alone evaluates once (its policy never changes): no curve, so its AUC is the 100-episode
+    re-evaluation, not the in-run figure from a few episodes; a run with a curve integrates it."""
+    import json
+
+    runs = ROOT / "bench" / "results" / "runs" / "learn_cpu-anchor"
+    bc = runs / "bc_button-press-v3_eps0.4_s0"
+    record = {**json.loads((bc / "bench_run.json").read_text()), "run_dir": str(bc)}
+    assert record["final_reeval"] == 0.58
+    assert learn.summarise(record, [])["auc"] == 0.58  # the in-run evaluation read 0.3
+    oracle = runs / "oracle_button-press-v3_eps0.4_s0"
+    record = {**json.loads((oracle / "bench_run.json").read_text()), "run_dir": str(oracle)}
+    curve = learn.summarise(record, [])
+    assert 0.0 < curve["auc"] < 1.0 and curve["auc"] != record["final_reeval"]
