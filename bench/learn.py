@@ -14,6 +14,8 @@ Methods (the paper's Figures 2, 3 and 5):
     python bench/learn.py --quick                                   # < 1 minute, smoke-sized
     python bench/learn.py --protocol cpu                            # the CPU protocol (README)
     python bench/learn.py --protocol cpu --report-only              # rebuild JSON/table/plot from finished runs
+    python bench/learn.py --protocol cpu-anchor-r4 --out bench/results/runs/learn_cpu-anchor-r4 --report-only \
+        --with-runs bench/results/runs/learn_cpu-anchor                 # ... with the oracle/BC runs it shares
     python bench/learn.py --protocol gpu                            # the paper's settings, for a GPU
 
 Runs are resumable and never repeated: a run folder whose `bench_run.json` says it finished with the
@@ -106,6 +108,15 @@ PROTOCOLS = {
                    "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
                    "steps": 100_000, "parallel": 2, "final_episodes": 100,
                    "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR]},
+    # The same with fresh reward models every 4th round (reward.reinit_every = 4, 2026-12-21), for
+    # every method alike: with the moving anchor the carried models of cpu-anchor lagged the policy
+    # (TREND seed 0 ended below its BC policy); fresh ones trained on every label so far follow it
+    # (README, "Fresh reward models every fourth round"). The oracle and BC never train r_hat, so
+    # their runs are cpu-anchor's, bit for bit.
+    "cpu-anchor-r4": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+                      "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
+                      "steps": 100_000, "parallel": 2, "final_episodes": 100,
+                      "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4"]},
     # Its first runs: bf16 autocast (protocol-base.toml's setting) on a CPU with AMX, 10 epochs over
     # every label every round (bench/results/learn_cpu-bf16.json).
     "cpu-bf16": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
@@ -428,6 +439,9 @@ def main() -> None:
     p.add_argument("--checkpoint-curve", action="store_true",
                    help="also re-evaluate every kept checkpoint (the oracle's budget calibration)")
     p.add_argument("--report-only", action="store_true", help="run nothing: report the finished runs in --out")
+    p.add_argument("--with-runs", action="append", default=[], type=Path, metavar="DIR",
+                   help="with --report-only: also report the finished runs in DIR that --out lacks (e.g. "
+                        "the oracle and BC runs another protocol shares, kept once)")
     p.add_argument("--readme", default=None, help="write the generated table into this README's marked block")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="extra config override for every run (after the protocol's own)")
@@ -437,6 +451,8 @@ def main() -> None:
     for k in ("methods", "seeds", "eps", "steps", "parallel", "final_episodes"):
         if getattr(args, k) is not None:
             proto[k] = getattr(args, k)
+    if args.with_runs and not args.report_only:
+        p.error("--with-runs goes with --report-only")
     if proto["final_episodes"] < 0:
         p.error(f"--final-episodes must be 0 or more (got {proto['final_episodes']})")
     proto["set"] = [*proto["set"], *args.set]
@@ -445,12 +461,18 @@ def main() -> None:
     t0 = time.time()
     if args.report_only:  # every finished run in the folder, whatever grid it came from
         runs = []
-        for rec in sorted(out.glob(f"*/{RUN_RECORD}")):
+        records = [rec for d in (out, *args.with_runs) for rec in sorted(d.glob(f"*/{RUN_RECORD}"))]
+        for rec in records:
             m = re.fullmatch(r"(.+)_(.+-v\d)_eps([\d.]+)_s(\d+)", rec.parent.name)
             if m and m.group(1) in METHODS:
                 done = json.loads(rec.read_text())
                 runs.append({"method": m.group(1), "task": m.group(2), "eps": float(m.group(3)),
                              "seed": int(m.group(4)), "run_dir": str(rec.parent), **done})
+        # --out's runs first: a --with-runs folder only fills in the (method, task, eps, seed) it lacks
+        kept: dict[tuple, dict] = {}
+        for r in runs:
+            kept.setdefault((r["method"], r["task"], r["eps"], r["seed"]), r)
+        runs = list(kept.values())
     else:
         grid = list(itertools.product(proto["methods"], proto["tasks"], proto["eps"], proto["seeds"]))
         with ThreadPoolExecutor(proto["parallel"]) as pool:

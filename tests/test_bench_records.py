@@ -68,3 +68,24 @@ def test_a_one_evaluation_run_reports_its_re_evaluated_success_as_its_auc():
     record = {**json.loads((oracle / "bench_run.json").read_text()), "run_dir": str(oracle)}
     curve = learn.summarise(record, [])
     assert 0.0 < curve["auc"] < 1.0 and curve["auc"] != record["final_reeval"]
+
+
+def test_a_report_fills_in_from_with_runs_only_what_its_own_folder_lacks(tmp_path):
+    """--with-runs: cpu-anchor-r4's report takes the oracle and BC runs it shares with cpu-anchor
+    from cpu-anchor's folder, and TREND seed 0 from its own (0.91), not cpu-anchor's (0.55)."""
+    import json
+    import os
+    import subprocess
+
+    runs = ROOT / "bench" / "results" / "runs"
+    out = tmp_path / "report.json"
+    subprocess.run([sys.executable, str(ROOT / "bench" / "learn.py"), "--protocol", "cpu-anchor-r4",
+                    "--out", str(runs / "learn_cpu-anchor-r4"), "--report-only",
+                    "--with-runs", str(runs / "learn_cpu-anchor"), "--json", str(out)],
+                   cwd=ROOT, check=True, capture_output=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"})
+    report = json.loads(out.read_text())
+    by = {(r["method"], r["seed"]): r for r in report["runs"]}
+    assert by[("trend", 0)]["final_reeval"] == 0.91
+    assert "learn_cpu-anchor-r4" in by[("trend", 0)]["run_dir"]
+    assert sorted(s for m, s in by if m == "bc") == [0, 1, 2, 3, 4]
+    assert by[("oracle", 0)]["final_reeval"] == 1.0
