@@ -460,18 +460,15 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     if args.report_only:  # every finished run in the folder, whatever grid it came from
-        runs = []
-        records = [rec for d in (out, *args.with_runs) for rec in sorted(d.glob(f"*/{RUN_RECORD}"))]
-        for rec in records:
-            m = re.fullmatch(r"(.+)_(.+-v\d)_eps([\d.]+)_s(\d+)", rec.parent.name)
-            if m and m.group(1) in METHODS:
-                done = json.loads(rec.read_text())
-                runs.append({"method": m.group(1), "task": m.group(2), "eps": float(m.group(3)),
-                             "seed": int(m.group(4)), "run_dir": str(rec.parent), **done})
         # --out's runs first: a --with-runs folder only fills in the (method, task, eps, seed) it lacks
         kept: dict[tuple, dict] = {}
-        for r in runs:
-            kept.setdefault((r["method"], r["task"], r["eps"], r["seed"]), r)
+        for rec in (rec for d in (out, *args.with_runs) for rec in sorted(d.glob(f"*/{RUN_RECORD}"))):
+            m = re.fullmatch(r"(.+)_(.+-v\d)_eps([\d.]+)_s(\d+)", rec.parent.name)
+            if m and m.group(1) in METHODS:
+                key = (m.group(1), m.group(2), float(m.group(3)), int(m.group(4)))
+                if key not in kept:
+                    kept[key] = {"method": key[0], "task": key[1], "eps": key[2], "seed": key[3],
+                                 "run_dir": str(rec.parent), **json.loads(rec.read_text())}
         runs = list(kept.values())
     else:
         grid = list(itertools.product(proto["methods"], proto["tasks"], proto["eps"], proto["seeds"]))

@@ -48,8 +48,8 @@ def test_a_cap_above_every_round_changes_nothing():
         assert torch.equal(a, b)
 
 
-def test_trend_train_caps_its_carried_rounds(tmp_path):
-    """The key reaches the process that trains: a small `trend train` run logs capped rounds."""
+def _train_rounds(tmp_path, extra: list[str]) -> list[dict]:
+    """The reward rounds a small `trend train` run logs, with these --set items on top."""
     import json
     import subprocess
     import sys
@@ -60,13 +60,26 @@ def test_trend_train_caps_its_carried_rounds(tmp_path):
             "sac.seed_steps=200", "query.interval_steps=200", "query.per_round=20", "bc.pretrain_steps=50",
             "sac.batch_size=32", "sac.compile=false", "reward.compile=false", "reward.epochs=4",
             "reward.max_round_pairs=40", "reward.reinit_each_round=false", "reward.early_stop_acc=1.0",
-            "train.checkpoint_every=100000"]
+            "train.checkpoint_every=100000", *extra]
     args = [sys.executable, "-m", "services.cli", "train", "-c", str(root / "configs/protocol-base.toml"),
             "--run-dir", str(tmp_path / "run"), "--steps", "800", "--no-progress"]
     for s in sets:
         args += ["--set", s]
     subprocess.run(args, cwd=root, check=True, capture_output=True, timeout=600)
-    rounds = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
-              if json.loads(line)["kind"] == "reward"]
+    return [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+            if json.loads(line)["kind"] == "reward"]
+
+
+def test_trend_train_caps_its_carried_rounds(tmp_path):
+    """The key reaches the process that trains: a small `trend train` run logs capped rounds."""
+    rounds = _train_rounds(tmp_path, [])
     # 20, 40, 60 labels: the first round fresh (4 epochs), then round(40/40) = 1, round(40/60) = 1
     assert [r["reward_epochs"] for r in rounds[:3]] == [4, 1, 1]
+
+
+def test_trend_train_runs_the_recent_label_passes_of_carried_rounds(tmp_path):
+    """reward.recent_labels/recent_epochs reach the process that trains: carried rounds log their
+    recent passes on top of the capped ones, the first (fresh) round none."""
+    rounds = _train_rounds(tmp_path, ["reward.recent_labels=20", "reward.recent_epochs=2"])
+    assert [r["reward_recent_epochs"] for r in rounds[:3]] == [0, 2, 2]
+    assert [r["reward_epochs"] for r in rounds[:3]] == [4, 2 + 1, 2 + 1]

@@ -143,9 +143,7 @@ class RewardTrainer:
         recent = min(self.cfg.recent_labels, len(data))
         if recent and not fresh and self.epochs_done > 0:
             for _ in range(self.cfg.recent_epochs):
-                ep = self.train_epoch(data, self.epochs_done, start=len(data) - recent)
-                self.selector.end_epoch()
-                self.epochs_done += 1
+                ep = self._pass(data, self.epochs_done, start=len(data) - recent)
                 stats.recent_epochs += 1
                 stats.epoch_clean_ratio.append(ep["clean_ratio"])
         for epoch in range(epochs):
@@ -153,9 +151,7 @@ class RewardTrainer:
             # model that has not yet learned anything should train on every pair (with fresh
             # models each round, that is every round's first epochs). reward.rewarm_each_round
             # restarts it every round for carried models too.
-            ep = self.train_epoch(data, epoch if fresh or self.cfg.rewarm_each_round else self.epochs_done)
-            self.selector.end_epoch()
-            self.epochs_done += 1
+            ep = self._pass(data, epoch if fresh or self.cfg.rewarm_each_round else self.epochs_done)
             stats.epochs = stats.recent_epochs + epoch + 1
             stats.train_acc, stats.loss, stats.selected_frac = ep["acc"], ep["loss"], ep["selected_frac"]
             stats.epoch_clean_ratio.append(ep["clean_ratio"])
@@ -166,6 +162,13 @@ class RewardTrainer:
         valid = [c for c in stats.epoch_clean_ratio if c == c]
         stats.clean_ratio = float(np.mean(valid)) if valid else float("nan")
         return stats
+
+    def _pass(self, data: PreferenceDataset | LabelPrefix, epoch: int, start: int = 0) -> dict[str, float]:
+        """One counted epoch: train_epoch, then the selector's and the trainer's epoch bookkeeping."""
+        ep = self.train_epoch(data, epoch, start)
+        self.selector.end_epoch()
+        self.epochs_done += 1
+        return ep
 
     def round_epochs(self, labels: int, fresh: bool) -> int:
         """Epochs of a round on ``labels`` pairs: reward.epochs, or for carried models under
