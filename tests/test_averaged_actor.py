@@ -72,7 +72,8 @@ def test_deterministic_actions_come_from_the_averaged_actor_and_sampled_ones_fro
     assert sampled.tolist() == pytest.approx(want_sampled.tolist(), abs=1e-6)
 
 
-def _policy_after(anchor: str, tau: float, prior_weight: float, updates: int = 300) -> float:
+def _policy_after(anchor: str, tau: float, prior_weight: float, updates: int = 300,
+                  frozen_weight: float = 0.0) -> float:
     """The policy's mean action on its own states after ``updates`` steps against a critic whose
     favourite action is 0.7, starting from a BC policy at -0.7 (see test_policy_terms)."""
     torch.manual_seed(0)
@@ -86,7 +87,11 @@ def _policy_after(anchor: str, tau: float, prior_weight: float, updates: int = 3
     batch = {"obs": obs, "act": torch.zeros(64, 2), "next_obs": obs, "reward": torch.zeros(64),
              "not_done": torch.ones(64)}
     for _ in range(updates):
-        sac.update(batch, obs, prior_weight=prior_weight)
+        if frozen_weight:  # the frozen pull is a term of the actor's BC loss graph, as in the learner
+            sac.update(batch, obs, obs, torch.full((64, 2), -0.7), lambda_bc=1e-9, prior_weight=prior_weight,
+                       frozen_prior_weight=frozen_weight)
+        else:
+            sac.update(batch, obs, prior_weight=prior_weight)
     with torch.no_grad():
         return float(sac.actor.mean_action(obs).mean())
 
@@ -99,6 +104,22 @@ def test_an_averaged_anchor_lets_the_policy_move_where_a_frozen_bc_anchor_holds_
     assert held_by_bc < -0.3  # the frozen BC policy holds it near -0.7
     # The anchor follows the policy: the same pull slows the policy but lets it go.
     assert 0.3 < held_by_average < free
+
+
+def test_a_frozen_prior_beside_the_moving_anchor_keeps_the_policy_nearer_the_bc_policy():
+    held_by_average = _policy_after("averaged", 0.02, prior_weight=3.0, frozen_weight=1e-12)
+    with_floor = _policy_after("averaged", 0.02, prior_weight=3.0, frozen_weight=1.0)
+    assert held_by_average > 0.3  # as above: the moving anchor alone lets the policy go
+    # The fixed pull towards the BC policy (-0.7) leaves it between the two, nearer BC than before.
+    assert -0.7 < with_floor < held_by_average - 0.2
+
+
+def test_a_frozen_prior_weight_needs_the_moving_anchor():
+    with pytest.raises(ValidationError, match="frozen_prior_weight.*prior_anchor"):
+        TrendConfig.model_validate({"bc": {"frozen_prior_weight": 0.02}})
+    cfg = TrendConfig.model_validate({"bc": {"prior_anchor": "averaged", "frozen_prior_weight": 0.02},
+                                      "sac": {"actor_avg_tau": 0.001}})
+    assert cfg.bc.frozen_prior_weight == 0.02
 
 
 def test_the_averaged_actor_is_saved_and_a_checkpoint_without_one_starts_it_at_the_actor():

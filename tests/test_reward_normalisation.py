@@ -114,3 +114,51 @@ def test_a_pessimistic_reward_is_the_members_mean_less_beta_spreads_and_off_it_i
     # Off (the default), SAC's reward is the ensemble mean itself, bit for bit.
     m = len(plain.replay)
     assert np.array_equal(plain.replay.reward[:m], plain.reward_of(plain.replay.obs[:m], plain.replay.act[:m]))
+
+
+def _rounds_on_truth(flip_last: bool) -> dict[str, float]:
+    """Rounds of labels from the true returns (true reward obs[:, 0]); the last round's given labels
+    reversed where ``flip_last`` (a teacher gone wrong), its truths kept. Returns that round's record."""
+    rng = np.random.default_rng(5)
+    lrn = _learner("none")
+    for e in range(30):
+        seg = _segment(rng, e)
+        seg.rewards = seg.obs[:-1, 0].copy()
+        lrn.add_segment(seg)
+    lrn.cfg.reward.epochs = 10
+    for r in range(6):
+        queries = lrn.make_queries()
+        r0 = np.array([lrn.pool.get(q.seg0).true_return for q in queries])
+        r1 = np.array([lrn.pool.get(q.seg1).true_return for q in queries])
+        y = (r1 > r0).astype(float)
+        if flip_last and r == 5:
+            y = 1 - y
+        lrn.add_labels({q.query_id: float(v) for q, v in zip(queries, y, strict=True)})
+        record = lrn.round_record(lrn.train_reward())
+        if r == 0:
+            assert "reward_new_label_acc" not in record  # no r_hat before the first round to hold out
+        else:  # each round holds out exactly the labels that came in since the last one
+            assert lrn.labels_trained == len(lrn.prefs) == 8 * (r + 1)
+    return record
+
+
+def test_r_hat_is_checked_on_each_rounds_new_labels_before_it_trains_on_them():
+    agree, flipped = _rounds_on_truth(flip_last=False), _rounds_on_truth(flip_last=True)
+    assert agree["reward_new_label_acc"] == agree["reward_new_true_acc"] >= 0.75
+    # The same r_hat and pairs: the reversed labels read as disagreement, the truth does not move.
+    assert flipped["reward_new_true_acc"] == agree["reward_new_true_acc"]
+    assert flipped["reward_new_label_acc"] == pytest.approx(1 - agree["reward_new_label_acc"])
+
+
+def test_the_held_out_label_count_survives_a_checkpoint():
+    rng = np.random.default_rng(6)
+    lrn = _learner("none")
+    _one_round(lrn, rng)
+    state = lrn.state_dict()
+    back = _learner("none")
+    back.load_state_dict(state)
+    assert back.labels_trained == lrn.labels_trained == len(lrn.prefs) > 0
+    del state["counters"]["labels_trained"]  # a checkpoint from before the count
+    old = _learner("none")
+    old.load_state_dict(state)
+    assert old.labels_trained == len(lrn.prefs)

@@ -267,6 +267,11 @@ class BCConfig(_Section):
     # policy slowly, so the term limits how fast the policy moves (slower than r_hat's next labels can
     # correct it) instead of where it may go.
     prior_anchor: Literal["bc", "averaged"] = "bc"
+    # Beyond the paper (0: off): with prior_anchor = "averaged", a second, constant pull of this weight
+    # towards the frozen BC policy. The moving anchor follows a policy that a transiently wrong r_hat
+    # leads away, so nothing stops it below the BC policy it started from; a small fixed pull keeps a
+    # floor under that without the full floor's cap on the ceiling.
+    frozen_prior_weight: float = Field(0.0, ge=0)
 
 
 class TrainConfig(_Section):
@@ -318,6 +323,9 @@ class TrendConfig(_Section):
     def _anchor_needs_average(self) -> TrendConfig:
         if self.bc.prior_anchor == "averaged" and self.sac.actor_avg_tau == 0:
             raise ValueError("bc.prior_anchor = 'averaged' needs sac.actor_avg_tau > 0 (the averaged actor)")
+        if self.bc.frozen_prior_weight > 0 and self.bc.prior_anchor != "averaged":
+            raise ValueError("bc.frozen_prior_weight > 0 needs bc.prior_anchor = 'averaged' (with the 'bc' "
+                             "anchor the prior term already pulls towards the frozen BC policy)")
         return self
 
     @property

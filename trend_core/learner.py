@@ -94,6 +94,10 @@ class TrendLearner:
         self.late: dict[int, Query] = {}  # abandoned by a round's timeout, still welcome
         self.policy_version = 0
         self.last_round: RoundStats | None = None
+        # Labels the last reward round trained on: the ones after them are new to r_hat, so its
+        # agreement with them before the next round is a held-out check that needs no ground truth.
+        self.labels_trained = 0
+        self._new_label_agreement: dict[str, float] = {}
         self.labels_seen: set[int] = set()
         self.reward_norm = (0.0, 1.0)  # (shift, scale): SAC's reward = (r_hat - shift) / scale
         self._round_open = False  # between start_reward and land_reward
@@ -232,6 +236,8 @@ class TrendLearner:
         if background:
             self._frozen_reward = copy.deepcopy(self.ensemble)
         data = LabelPrefix(self.prefs)
+        self._new_label_agreement = self.new_label_agreement(self.labels_trained, len(data))
+        self.labels_trained = len(data)
         fresh = self.reward_trainer.start_round(len(data))
         return lambda: self.reward_trainer.run_round(data, fresh)
 
@@ -267,13 +273,33 @@ class TrendLearner:
         acc, corr = ranking_agreement(true, pred.sum(1))
         return {"reward_true_pair_acc": acc, "reward_true_corr": corr, "reward_std": step_std}
 
+    @torch.no_grad()
+    def new_label_agreement(self, start: int, stop: int) -> dict[str, float]:
+        """r_hat (the ensemble mean, before it trains on them) against labels start..stop: the share
+        of decided labels it agrees with, and where the truth is known its agreement with the truth.
+        Labels no model has trained on are held out, so a drop shows r_hat failing on where the policy
+        now goes, with no ground truth needed (a perfect r_hat agrees with 1 - eps of a noisy
+        teacher's labels). Nothing before the first round: there is no r_hat yet."""
+        if self.reward_rounds == 0 or stop <= start:
+            return {}
+        obs = torch.as_tensor(self.prefs.obs[start:stop], device=self.device)
+        act = torch.as_tensor(self.prefs.act[start:stop], device=self.device)
+        second = (self.ensemble.preference_probs(obs, act).mean(0) > 0.5).cpu().numpy()
+        out = {}
+        for key, y in (("reward_new_label_acc", self.prefs.y[start:stop]),
+                       ("reward_new_true_acc", self.prefs.y_true[start:stop])):
+            decided = (y == 0.0) | (y == 1.0)  # ties (0.5) and unknown truths (NaN) say nothing
+            if decided.any():
+                out[key] = float((second[decided] == (y[decided] == 1.0)).mean())
+        return out
+
     def round_record(self, stats: RoundStats) -> dict[str, float]:
         """The metrics every reward round logs, in `trend train` and in the learner service alike."""
         return {"reward_epochs": stats.epochs, "reward_recent_epochs": stats.recent_epochs,
                 "reward_acc": stats.train_acc, "reward_loss": stats.loss,
                 "selected_frac": stats.selected_frac, "clean_ratio": stats.clean_ratio,
                 "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
-                "labels_total": stats.labels, **self.reward_quality()}
+                "labels_total": stats.labels, **self._new_label_agreement, **self.reward_quality()}
 
     # ---- policy --------------------------------------------------------------------------
     def pretrain_bc(self, progress=None) -> list[float]:
@@ -285,7 +311,7 @@ class TrendLearner:
         losses = self.sac.pretrain_bc(torch.as_tensor(t["obs"], device=self.device),
                                       torch.as_tensor(t["act"], device=self.device),
                                       bc.pretrain_steps, bc.pretrain_lr, bc.pretrain_batch, g, progress)
-        if bc.prior_weight > 0 or (bc.prior_weight_end or 0) > 0:
+        if bc.prior_weight > 0 or (bc.prior_weight_end or 0) > 0 or bc.frozen_prior_weight > 0:
             self.sac.snapshot_prior()
         self.policy_version += 1
         return losses
@@ -355,7 +381,8 @@ class TrendLearner:
             crit, e = to_tensors(critic_np, self.device), to_tensors(eb, self.device)
             actor_obs = crit["obs"][: bs - n_exp]
             info = self.sac.update(crit, actor_obs, e["obs"], e["act"], self.lambda_bc(), cfg.bc.q_normalize,
-                                   cfg.bc.q_filter, self.prior_weight(), cfg.bc.q_scale)
+                                   cfg.bc.q_filter, self.prior_weight(), cfg.bc.q_scale,
+                                   cfg.bc.frozen_prior_weight)
         else:
             crit = to_tensors(rb, self.device)
             info = self.sac.update(crit, crit["obs"])
@@ -388,7 +415,7 @@ class TrendLearner:
             "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
             "counters": {k: getattr(self, k) for k in (
                 "env_steps", "reward_rounds", "feedback_used", "queries_asked", "next_query_id",
-                "next_round_at", "policy_version", "learning_from", "update_credit")},
+                "next_round_at", "policy_version", "learning_from", "update_credit", "labels_trained")},
             "reward_norm": self.reward_norm,
             "pending": dict(self.pending), "late": dict(self.late), "labels_seen": sorted(self.labels_seen),
         }
@@ -404,6 +431,8 @@ class TrendLearner:
         torch.set_rng_state(s["torch_rng"])
         for k, v in s["counters"].items():
             setattr(self, k, v)
+        if "labels_trained" not in s["counters"]:  # a checkpoint from before the count: every label so far
+            self.labels_trained = len(self.prefs)
         self.pending = dict(s["pending"])
         self.late = dict(s["late"])
         self.labels_seen = set(s["labels_seen"])

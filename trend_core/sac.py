@@ -173,6 +173,13 @@ class SAC:
         """The policy the prior term pulls towards (bc.prior_anchor), None where there is none."""
         return self.actor_avg if self.prior_anchor == "averaged" else self.prior
 
+    def _frozen_weight(self, weight: float) -> torch.Tensor | None:
+        """The frozen BC policy's own pull (bc.frozen_prior_weight) as a tensor, None where it is off
+        or already the anchor (so the loss graph carries no term for it)."""
+        if weight <= 0 or self.prior is None or self.anchor is self.prior:
+            return None
+        return torch.tensor(float(weight), device=self.device)
+
     @property
     def eval_actor(self) -> Actor:
         """The evaluated and deployed policy: the averaged actor where sac.actor_avg_tau keeps one."""
@@ -208,7 +215,7 @@ class SAC:
     def _actor_loss(self, actor_obs: torch.Tensor, bc_obs: torch.Tensor | None, bc_act: torch.Tensor | None,
                     alpha: torch.Tensor, lambda_bc: torch.Tensor, prior_weight: torch.Tensor,
                     q_normalize: bool, filter_bc: bool, use_prior: bool,
-                    q_scale_std: bool = False) -> dict[str, torch.Tensor]:
+                    q_scale_std: bool = False, frozen_weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """L_actor (+ lambda_BC * BC, + the prior term): the total to backpropagate, its parts, and
         log pi of the sampled actions (the temperature's loss reads it). bc_obs None: no BC term."""
         n_sac = len(actor_obs)
@@ -239,18 +246,26 @@ class SAC:
                 l_prior = ((mean_a - prior_a) ** 2).sum(-1).mean().float()
                 total = total + prior_weight * l_prior
                 out["prior_loss"] = l_prior.detach()
+            if frozen_weight is not None:  # bc.frozen_prior_weight: the frozen BC policy beside a moving anchor
+                with torch.no_grad():
+                    bc_a = self.prior.mean_action(actor_obs)
+                l_frozen = ((mean_a - bc_a) ** 2).sum(-1).mean().float()
+                total = total + frozen_weight * l_frozen
+                out["frozen_prior_loss"] = l_frozen.detach()
         out.update(total=total, actor_loss=actor_loss.detach(), logp=logp.detach())
         return out
 
     def update(self, critic_batch: dict[str, torch.Tensor], actor_obs: torch.Tensor,
                bc_obs: torch.Tensor | None = None, bc_act: torch.Tensor | None = None,
                lambda_bc: float = 0.0, q_normalize: bool = False, filter_bc: bool = False,
-               prior_weight: float = 0.0, q_scale: str = "mean_abs") -> dict[str, torch.Tensor]:
+               prior_weight: float = 0.0, q_scale: str = "mean_abs",
+               frozen_prior_weight: float = 0.0) -> dict[str, torch.Tensor]:
         """One SAC(+BC) step. The critic trains on critic_batch, the actor's SAC term on actor_obs,
         its BC term on (bc_obs, bc_act); q_normalize divides the SAC term by mean |Q| (q_scale "std":
         by Q's spread over the batch; no gradient either way);
         filter_bc keeps the BC term only where Q rates the demo action higher (:func:`q_filter`);
-        prior_weight weighs the squared distance to the prior policy's mean action on actor_obs.
+        prior_weight weighs the squared distance to the prior policy's mean action on actor_obs;
+        frozen_prior_weight the same distance to the frozen BC policy's where the anchor moves.
         Returns detached tensors (:func:`as_floats` reads them when they are logged)."""
         cfg = self.cfg
         alpha = self.alpha.detach()
@@ -271,7 +286,7 @@ class SAC:
                                       torch.tensor(float(lambda_bc), device=self.device),
                                       torch.tensor(float(prior_weight), device=self.device), q_normalize,
                                       filter_bc and use_bc, prior_weight > 0 and self.anchor is not None,
-                                      q_scale == "std")
+                                      q_scale == "std", self._frozen_weight(frozen_prior_weight))
             self.actor_opt.zero_grad(set_to_none=True)
             out.pop("total").backward()
             self.critic.requires_grad_(True)
