@@ -11,6 +11,10 @@ returns under the true reward and under the checkpoint's r_hat, with their succe
 ensemble members' mean spread of r_hat: where a policy goes when it fails, and whether the members
 agree that it is good there.
 
+--expert adds Meta-World's scripted expert (the demonstrator), whose episodes succeed: whether r_hat
+rates succeeding above the BC policy at all. Where the run keeps an averaged actor (sac.actor_avg_tau),
+"averaged_policy" is the evaluated one and "policy" the online actor.
+
 --retrain-epochs N also trains fresh reward models (same config, new seed) on all the checkpoint's
 labels at once for N epochs and reports every rollout's r_hat under them too ("r_hat_fresh"): where
 the run's own models and fresh ones disagree on the same labels, the error is in how the run's
@@ -73,6 +77,19 @@ def rollouts(lrn: TrendLearner, actor, env, episodes: int, per_episode: bool = F
     return {**out, "episodes": detail} if per_episode else out
 
 
+class ScriptedExpert:
+    """The task's scripted expert behind the actor's ``mean_action`` call (one observation a call)."""
+
+    def __init__(self, task: str):
+        from trend_core.demos import expert_policy
+
+        self.policy = expert_policy(task)
+
+    def mean_action(self, obs: torch.Tensor) -> torch.Tensor:
+        a = self.policy.get_action(obs.squeeze(0).numpy().astype(np.float64))
+        return torch.as_tensor(np.clip(a, -1, 1), dtype=torch.float32).unsqueeze(0)
+
+
 def continued(lrn: TrendLearner, cfg: TrendConfig, epochs: int, sets: list[str]) -> tuple[RewardEnsemble, dict]:
     """The run's own reward models after one more round on its labels, with ``sets`` applied."""
     import copy
@@ -96,6 +113,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--seed", type=int, default=1234, help="env seed of the rollouts (both policies alike)")
     p.add_argument("--per-episode", action="store_true", help="each episode's positions, returns and spread")
+    p.add_argument("--expert", action="store_true", help="also roll out the scripted expert")
     p.add_argument("--retrain-epochs", type=int, default=0, help="also score under fresh models trained on "
                    "the checkpoint's labels for this many epochs (0: not)")
     p.add_argument("--continue-epochs", type=int, default=0, help="train the run's own models one more round "
@@ -126,6 +144,12 @@ def main() -> None:
         out = {"env_steps": step, **extra,
                "policy": rollouts(lrn, lrn.sac.actor, make_env(cfg.env, args.seed), args.episodes,
                                   args.per_episode, fresh)}
+        if lrn.sac.actor_avg is not None:
+            out["averaged_policy"] = rollouts(lrn, lrn.sac.actor_avg, make_env(cfg.env, args.seed), args.episodes,
+                                              args.per_episode, fresh)
+        if args.expert:
+            out["expert"] = rollouts(lrn, ScriptedExpert(cfg.env.task), make_env(cfg.env, args.seed),
+                                     args.episodes, args.per_episode, fresh)
         if lrn.sac.prior is not None:
             out["bc_policy"] = rollouts(lrn, lrn.sac.prior, make_env(cfg.env, args.seed), args.episodes,
                                         args.per_episode, fresh)
