@@ -72,19 +72,30 @@ def test_without_normalisation_sac_sees_r_hat_itself():
                                rtol=1e-6)
 
 
-def _train_on_truth(flip: bool) -> dict[str, float]:
-    """Segments whose true reward is obs[:, 0]; labels from the true returns (or always reversed)."""
-    rng = np.random.default_rng(3)
+def _truth_learner(seed: int) -> TrendLearner:
+    """A learner whose pool holds 30 segments with true reward obs[:, 0]."""
+    rng = np.random.default_rng(seed)
     lrn = _learner("none")
     for e in range(30):
         seg = _segment(rng, e)
         seg.rewards = seg.obs[:-1, 0].copy()
         lrn.add_segment(seg)
+    return lrn
+
+
+def _truth_queries(lrn: TrendLearner) -> tuple[list, np.ndarray]:
+    """A round's queries and the labels their true returns give (1: the second segment's is higher)."""
+    queries = lrn.make_queries()
+    r0 = np.array([lrn.pool.get(q.seg0).true_return for q in queries])
+    r1 = np.array([lrn.pool.get(q.seg1).true_return for q in queries])
+    return queries, (r1 > r0).astype(float)
+
+
+def _train_on_truth(flip: bool) -> dict[str, float]:
+    """Segments whose true reward is obs[:, 0]; labels from the true returns (or always reversed)."""
+    lrn = _truth_learner(3)
     for _ in range(6):
-        queries = lrn.make_queries()
-        r0 = np.array([lrn.pool.get(q.seg0).true_return for q in queries])
-        r1 = np.array([lrn.pool.get(q.seg1).true_return for q in queries])
-        y = (r1 > r0).astype(float)
+        queries, y = _truth_queries(lrn)
         lrn.add_labels({q.query_id: float(1 - v if flip else v) for q, v in zip(queries, y, strict=True)})
         lrn.reward_trainer.train_round(lrn.prefs, epochs=10, early_stop_acc=1.0)
         lrn.reward_rounds += 1
@@ -119,18 +130,10 @@ def test_a_pessimistic_reward_is_the_members_mean_less_beta_spreads_and_off_it_i
 def _rounds_on_truth(flip_last: bool) -> dict[str, float]:
     """Rounds of labels from the true returns (true reward obs[:, 0]); the last round's given labels
     reversed where ``flip_last`` (a teacher gone wrong), its truths kept. Returns that round's record."""
-    rng = np.random.default_rng(5)
-    lrn = _learner("none")
-    for e in range(30):
-        seg = _segment(rng, e)
-        seg.rewards = seg.obs[:-1, 0].copy()
-        lrn.add_segment(seg)
+    lrn = _truth_learner(5)
     lrn.cfg.reward.epochs = 10
     for r in range(6):
-        queries = lrn.make_queries()
-        r0 = np.array([lrn.pool.get(q.seg0).true_return for q in queries])
-        r1 = np.array([lrn.pool.get(q.seg1).true_return for q in queries])
-        y = (r1 > r0).astype(float)
+        queries, y = _truth_queries(lrn)
         if flip_last and r == 5:
             y = 1 - y
         lrn.add_labels({q.query_id: float(v) for q, v in zip(queries, y, strict=True)})
