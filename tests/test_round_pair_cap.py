@@ -83,3 +83,19 @@ def test_trend_train_runs_the_recent_label_passes_of_carried_rounds(tmp_path):
     rounds = _train_rounds(tmp_path, ["reward.recent_labels=20", "reward.recent_epochs=2"])
     assert [r["reward_recent_epochs"] for r in rounds[:3]] == [0, 2, 2]
     assert [r["reward_epochs"] for r in rounds[:3]] == [4, 2 + 1, 2 + 1]
+
+
+def test_trend_train_pulls_towards_the_frozen_bc_policy_and_checks_r_hat_on_new_labels(tmp_path):
+    """bc.frozen_prior_weight reaches the process that trains (its updates log the frozen pull beside
+    the moving anchor's), and every round after the first logs r_hat's held-out agreement."""
+    import json
+
+    _train_rounds(tmp_path, ["bc.prior_weight=0.1", "bc.prior_anchor=averaged", "sac.actor_avg_tau=0.01",
+                             "bc.frozen_prior_weight=0.02", "train.log_every=100"])
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    pulls = [r["frozen_prior_loss"] for r in rows if r["kind"] == "train" and "frozen_prior_loss" in r]
+    assert pulls and all(p >= 0 for p in pulls) and max(pulls) > 0
+    rounds = [r for r in rows if r["kind"] == "reward"]
+    assert "reward_new_label_acc" not in rounds[0]
+    assert all(0.0 <= r["reward_new_label_acc"] <= 1.0 and 0.0 <= r["reward_new_true_acc"] <= 1.0
+               for r in rounds[1:]) and len(rounds) > 1

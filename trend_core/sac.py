@@ -107,6 +107,13 @@ def as_floats(info: dict[str, torch.Tensor | float]) -> dict[str, float]:
     return {k: float(v) for k, v in info.items()}
 
 
+def distance_to(policy: Actor, obs: torch.Tensor, mean_action: torch.Tensor) -> torch.Tensor:
+    """E_s ||mu(s) - mu_policy(s)||^2: the prior terms' pull towards ``policy`` (no gradient into it)."""
+    with torch.no_grad():
+        target = policy.mean_action(obs)
+    return ((mean_action - target) ** 2).sum(-1).mean().float()
+
+
 def critic_target(reward: torch.Tensor, not_done: torch.Tensor, next_q: torch.Tensor,
                   next_log_prob: torch.Tensor, alpha: torch.Tensor | float, discount: float) -> torch.Tensor:
     """Soft Bellman target with clipped double-Q. next_q: (2, B) target-critic values at (s', a')."""
@@ -241,15 +248,11 @@ class SAC:
                 if keep is not None:
                     out["bc_kept"] = keep.mean()
             if use_prior:
-                with torch.no_grad():
-                    prior_a = self.anchor.mean_action(actor_obs)
-                l_prior = ((mean_a - prior_a) ** 2).sum(-1).mean().float()
+                l_prior = distance_to(self.anchor, actor_obs, mean_a)
                 total = total + prior_weight * l_prior
                 out["prior_loss"] = l_prior.detach()
             if frozen_weight is not None:  # bc.frozen_prior_weight: the frozen BC policy beside a moving anchor
-                with torch.no_grad():
-                    bc_a = self.prior.mean_action(actor_obs)
-                l_frozen = ((mean_a - bc_a) ** 2).sum(-1).mean().float()
+                l_frozen = distance_to(self.prior, actor_obs, mean_a)
                 total = total + frozen_weight * l_frozen
                 out["frozen_prior_loss"] = l_frozen.detach()
         out.update(total=total, actor_loss=actor_loss.detach(), logp=logp.detach())
