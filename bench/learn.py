@@ -117,6 +117,14 @@ PROTOCOLS = {
                       "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
                       "steps": 100_000, "parallel": 2, "final_episodes": 100,
                       "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4"]},
+    # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,900 in 39 rounds. At
+    # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,900
+    # are worth ~160 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.
+    "cpu-anchor-r4-q200": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+                           "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
+                           "steps": 100_000, "parallel": 2, "final_episodes": 100,
+                           "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4",
+                                   "query.per_round=200", "query.budget=8000"]},
     # Its first runs: bf16 autocast (protocol-base.toml's setting) on a CPU with AMX, 10 epochs over
     # every label every round (bench/results/learn_cpu-bf16.json).
     "cpu-bf16": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
@@ -442,6 +450,9 @@ def main() -> None:
     p.add_argument("--with-runs", action="append", default=[], type=Path, metavar="DIR",
                    help="with --report-only: also report the finished runs in DIR that --out lacks (e.g. "
                         "the oracle and BC runs another protocol shares, kept once)")
+    p.add_argument("--with-methods", nargs="+", choices=list(METHODS), default=None, metavar="METHOD",
+                   help="the methods a --with-runs folder may fill in (default: every method); e.g. "
+                        "oracle bc, where that folder also holds another protocol's TREND runs")
     p.add_argument("--readme", default=None, help="write the generated table into this README's marked block")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="extra config override for every run (after the protocol's own)")
@@ -453,6 +464,8 @@ def main() -> None:
             proto[k] = getattr(args, k)
     if args.with_runs and not args.report_only:
         p.error("--with-runs goes with --report-only")
+    if args.with_methods and not args.with_runs:
+        p.error("--with-methods goes with --with-runs")
     if proto["final_episodes"] < 0:
         p.error(f"--final-episodes must be 0 or more (got {proto['final_episodes']})")
     proto["set"] = [*proto["set"], *args.set]
@@ -462,9 +475,12 @@ def main() -> None:
     if args.report_only:  # every finished run in the folder, whatever grid it came from
         # --out's runs first: a --with-runs folder only fills in the (method, task, eps, seed) it lacks
         kept: dict[tuple, dict] = {}
-        for rec in (rec for d in (out, *args.with_runs) for rec in sorted(d.glob(f"*/{RUN_RECORD}"))):
-            m = re.fullmatch(r"(.+)_(.+-v\d)_eps([\d.]+)_s(\d+)", rec.parent.name)
-            if m and m.group(1) in METHODS:
+        borrowed = set(args.with_methods or METHODS)
+        for d in (out, *args.with_runs):
+            for rec in sorted(d.glob(f"*/{RUN_RECORD}")):
+                m = re.fullmatch(r"(.+)_(.+-v\d)_eps([\d.]+)_s(\d+)", rec.parent.name)
+                if not m or m.group(1) not in (METHODS if d == out else borrowed):
+                    continue
                 key = (m.group(1), m.group(2), float(m.group(3)), int(m.group(4)))
                 if key not in kept:
                     kept[key] = {"method": key[0], "task": key[1], "eps": key[2], "seed": key[3],

@@ -89,3 +89,30 @@ def test_a_report_fills_in_from_with_runs_only_what_its_own_folder_lacks(tmp_pat
     assert "learn_cpu-anchor-r4" in by[("trend", 0)]["run_dir"]
     assert sorted(s for m, s in by if m == "bc") == [0, 1, 2, 3, 4]
     assert by[("oracle", 0)]["final_reeval"] == 1.0
+
+
+def test_with_methods_keeps_another_protocols_trend_runs_out_of_a_report(tmp_path):
+    """cpu-anchor-r4-q200's folder holds TREND seeds 2-3 only; cpu-anchor's folder, which it borrows
+    the oracle and BC from, also holds a TREND seed 0 of another protocol. --with-methods oracle bc
+    keeps that one out; without it the report counts it as the protocol's seed 0."""
+    import json
+    import os
+    import subprocess
+
+    runs = ROOT / "bench" / "results" / "runs"
+
+    def report(*extra: str) -> dict:
+        out = tmp_path / "report.json"
+        subprocess.run([sys.executable, str(ROOT / "bench" / "learn.py"), "--protocol", "cpu-anchor-r4-q200",
+                        "--out", str(runs / "learn_cpu-anchor-r4-q200"), "--report-only",
+                        "--with-runs", str(runs / "learn_cpu-anchor"), *extra, "--json", str(out)],
+                       cwd=ROOT, check=True, capture_output=True, timeout=300,
+                       env={**os.environ, "MUJOCO_GL": "egl"})
+        return json.loads(out.read_text())
+
+    mixed = {(r["method"], r["seed"]) for r in report()["runs"]}
+    assert ("trend", 0) in mixed
+    kept = report("--with-methods", "oracle", "bc")
+    assert sorted(s for m, s in ((r["method"], r["seed"]) for r in kept["runs"]) if m == "trend") == [2, 3]
+    assert sorted(s for m, s in ((r["method"], r["seed"]) for r in kept["runs"]) if m == "bc") == [0, 1, 2, 3, 4]
+    assert kept["summary"]["trend_minus_bc"]["seeds"] == [2, 3]
