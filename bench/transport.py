@@ -6,6 +6,10 @@ included), the subscriber parses and fully validates it back into a Segment (dty
 finite values, ranges) — the work the learner does per segment. Rate = segments/s at the
 subscriber; both runs use BLOCK congestion control so nothing is dropped.
 
+Beside the ratio: encoding and decoding a segment timed alone in this process (no Zenoh), and the
+ratio the subscriber could reach if decoding were the only work it added to raw's per-message
+time (its one Python thread does both): the part of the gap that the decode's own cost explains.
+
     python bench/transport.py --quick
 """
 
@@ -75,6 +79,30 @@ def publisher(endpoint: str, n: int, encode: bool) -> None:
         time.sleep(0.5)
 
 
+def codec_costs(reps: int = 3000) -> tuple[float, float]:
+    """Seconds to encode one segment, and to parse and validate it as the subscriber does (the
+    median of five timed batches after a warm-up)."""
+    from services.bus import trend_pb2 as pb
+    from services.bus.codec import decode_segment, encode_segment, parse
+
+    seg = make_segment(np.random.default_rng(0))
+    raw = encode_segment(seg, "bench", "hammer-v3").SerializeToString()
+    enc = lambda: encode_segment(seg, "bench", "hammer-v3", seq=1).SerializeToString()  # noqa: E731
+    dec = lambda: decode_segment(parse(pb.Segment, raw), "bench", 39, 4, 50, physics=False)  # noqa: E731
+    out = []
+    for f in (enc, dec):
+        for _ in range(200):
+            f()
+        batches = []
+        for _ in range(5):
+            t = time.perf_counter()
+            for _ in range(reps // 5):
+                f()
+            batches.append((time.perf_counter() - t) / (reps // 5))
+        out.append(float(np.median(batches)))
+    return out[0], out[1]
+
+
 def run(n: int, ours: bool, port: int) -> float:
     ctx = mp.get_context("spawn")  # open Zenoh sessions after the fork, never before
     ready, result = ctx.Event(), ctx.Queue()
@@ -112,9 +140,14 @@ def main() -> None:
     size = len(__import__("services.bus.codec", fromlist=["x"]).encode_segment(
         make_segment(np.random.default_rng(0)), "bench", "hammer-v3").SerializeToString())
     r, o = float(np.median(raw)), float(np.median(ours))
-    print(f"segment {size} bytes: raw zenoh {r:.0f} msg/s, our bus (encode + validate) {o:.0f} msg/s")
+    enc, dec = codec_costs(1000 if args.quick else 5000)
+    decode_bound = (1 / r) / (1 / r + dec)
+    print(f"segment {size} bytes: raw zenoh {r:.0f} msg/s, our bus (encode + validate) {o:.0f} msg/s "
+          f"(ratio {o / r:.2f}); alone: encode {enc * 1e6:.1f} us, parse + validate {dec * 1e6:.1f} us, "
+          f"so decoding alone would allow {decode_bound:.2f} of raw")
     emit({"bench": "transport", "segment_bytes": size, "raw_msgs_per_s": r, "bus_msgs_per_s": o, "ratio": o / r,
-          "segments": n, "repeats": reps})
+          "ratios": [b / a for a, b in zip(raw, ours, strict=True)], "encode_us": enc * 1e6, "decode_us": dec * 1e6,
+          "decode_bound_ratio": decode_bound, "segments": n, "repeats": reps})
 
 
 if __name__ == "__main__":
