@@ -117,9 +117,9 @@ PROTOCOLS = {
                       "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
                       "steps": 100_000, "parallel": 2, "final_episodes": 100,
                       "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4"]},
-    # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,900 in 39 rounds. At
-    # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,900
-    # are worth ~160 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.
+    # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,600 in 38 rounds. At
+    # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,800
+    # are worth ~150 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.
     "cpu-anchor-r4-q200": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
                            "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
                            "steps": 100_000, "parallel": 2, "final_episodes": 100,

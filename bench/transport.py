@@ -79,9 +79,9 @@ def publisher(endpoint: str, n: int, encode: bool) -> None:
         time.sleep(0.5)
 
 
-def codec_costs(reps: int = 3000) -> tuple[float, float]:
-    """Seconds to encode one segment, and to parse and validate it as the subscriber does (the
-    median of five timed batches after a warm-up)."""
+def codec_costs(reps: int = 3000) -> tuple[int, float, float]:
+    """The encoded segment's size in bytes, the seconds to encode it, and to parse and validate it
+    as the subscriber does (each the median of five timed batches after a warm-up)."""
     from services.bus import trend_pb2 as pb
     from services.bus.codec import decode_segment, encode_segment, parse
 
@@ -100,7 +100,7 @@ def codec_costs(reps: int = 3000) -> tuple[float, float]:
                 f()
             batches.append((time.perf_counter() - t) / (reps // 5))
         out.append(float(np.median(batches)))
-    return out[0], out[1]
+    return len(raw), out[0], out[1]
 
 
 def run(n: int, ours: bool, port: int) -> float:
@@ -137,10 +137,8 @@ def main() -> None:
     for _ in range(reps):  # interleaved, so drift in machine load hits both alike
         raw.append(run(n, False, port()))
         ours.append(run(n, True, port()))
-    size = len(__import__("services.bus.codec", fromlist=["x"]).encode_segment(
-        make_segment(np.random.default_rng(0)), "bench", "hammer-v3").SerializeToString())
     r, o = float(np.median(raw)), float(np.median(ours))
-    enc, dec = codec_costs(1000 if args.quick else 5000)
+    size, enc, dec = codec_costs(1000 if args.quick else 5000)
     decode_bound = (1 / r) / (1 / r + dec)
     print(f"segment {size} bytes: raw zenoh {r:.0f} msg/s, our bus (encode + validate) {o:.0f} msg/s "
           f"(ratio {o / r:.2f}); alone: encode {enc * 1e6:.1f} us, parse + validate {dec * 1e6:.1f} us, "

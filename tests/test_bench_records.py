@@ -70,24 +70,34 @@ def test_a_one_evaluation_run_reports_its_re_evaluated_success_as_its_auc():
     assert 0.0 < curve["auc"] < 1.0 and curve["auc"] != record["final_reeval"]
 
 
-def test_a_report_fills_in_from_with_runs_only_what_its_own_folder_lacks(tmp_path):
-    """--with-runs: cpu-anchor-r4's report takes the oracle and BC runs it shares with cpu-anchor
-    from cpu-anchor's folder, and TREND seed 0 from its own (0.91), not cpu-anchor's (0.55)."""
+RUNS = ROOT / "bench" / "results" / "runs"
+
+
+def _report(tmp_path: Path, protocol: str, *extra: str) -> dict:
+    """bench/learn.py --report-only over the committed run folders, as a user runs it; its JSON."""
     import json
     import os
     import subprocess
 
-    runs = ROOT / "bench" / "results" / "runs"
     out = tmp_path / "report.json"
-    subprocess.run([sys.executable, str(ROOT / "bench" / "learn.py"), "--protocol", "cpu-anchor-r4",
-                    "--out", str(runs / "learn_cpu-anchor-r4"), "--report-only",
-                    "--with-runs", str(runs / "learn_cpu-anchor"), "--json", str(out)],
+    subprocess.run([sys.executable, str(ROOT / "bench" / "learn.py"), "--protocol", protocol,
+                    "--out", str(RUNS / f"learn_{protocol}"), "--report-only", *extra, "--json", str(out)],
                    cwd=ROOT, check=True, capture_output=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"})
-    report = json.loads(out.read_text())
+    return json.loads(out.read_text())
+
+
+def _seeds(report: dict, method: str) -> list[int]:
+    return sorted(r["seed"] for r in report["runs"] if r["method"] == method)
+
+
+def test_a_report_fills_in_from_with_runs_only_what_its_own_folder_lacks(tmp_path):
+    """--with-runs: cpu-anchor-r4's report takes the oracle and BC runs it shares with cpu-anchor
+    from cpu-anchor's folder, and TREND seed 0 from its own (0.91), not cpu-anchor's (0.55)."""
+    report = _report(tmp_path, "cpu-anchor-r4", "--with-runs", str(RUNS / "learn_cpu-anchor"))
     by = {(r["method"], r["seed"]): r for r in report["runs"]}
     assert by[("trend", 0)]["final_reeval"] == 0.91
     assert "learn_cpu-anchor-r4" in by[("trend", 0)]["run_dir"]
-    assert sorted(s for m, s in by if m == "bc") == [0, 1, 2, 3, 4]
+    assert _seeds(report, "bc") == [0, 1, 2, 3, 4]
     assert by[("oracle", 0)]["final_reeval"] == 1.0
 
 
@@ -95,24 +105,9 @@ def test_with_methods_keeps_another_protocols_trend_runs_out_of_a_report(tmp_pat
     """cpu-anchor-r4-q200's folder holds TREND seeds 2-3 only; cpu-anchor's folder, which it borrows
     the oracle and BC from, also holds a TREND seed 0 of another protocol. --with-methods oracle bc
     keeps that one out; without it the report counts it as the protocol's seed 0."""
-    import json
-    import os
-    import subprocess
-
-    runs = ROOT / "bench" / "results" / "runs"
-
-    def report(*extra: str) -> dict:
-        out = tmp_path / "report.json"
-        subprocess.run([sys.executable, str(ROOT / "bench" / "learn.py"), "--protocol", "cpu-anchor-r4-q200",
-                        "--out", str(runs / "learn_cpu-anchor-r4-q200"), "--report-only",
-                        "--with-runs", str(runs / "learn_cpu-anchor"), *extra, "--json", str(out)],
-                       cwd=ROOT, check=True, capture_output=True, timeout=300,
-                       env={**os.environ, "MUJOCO_GL": "egl"})
-        return json.loads(out.read_text())
-
-    mixed = {(r["method"], r["seed"]) for r in report()["runs"]}
-    assert ("trend", 0) in mixed
-    kept = report("--with-methods", "oracle", "bc")
-    assert sorted(s for m, s in ((r["method"], r["seed"]) for r in kept["runs"]) if m == "trend") == [2, 3]
-    assert sorted(s for m, s in ((r["method"], r["seed"]) for r in kept["runs"]) if m == "bc") == [0, 1, 2, 3, 4]
+    borrow = ["--with-runs", str(RUNS / "learn_cpu-anchor")]
+    assert 0 in _seeds(_report(tmp_path, "cpu-anchor-r4-q200", *borrow), "trend")
+    kept = _report(tmp_path, "cpu-anchor-r4-q200", *borrow, "--with-methods", "oracle", "bc")
+    assert _seeds(kept, "trend") == [2, 3]
+    assert _seeds(kept, "bc") == [0, 1, 2, 3, 4]
     assert kept["summary"]["trend_minus_bc"]["seeds"] == [2, 3]
