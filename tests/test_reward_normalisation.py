@@ -119,12 +119,33 @@ def test_a_pessimistic_reward_is_the_members_mean_less_beta_spreads_and_off_it_i
     obs, act = pess.replay.obs[:n], pess.replay.act[:n]
     with torch.no_grad():
         members = torch.stack([m(torch.as_tensor(obs), torch.as_tensor(act)) for m in pess.ensemble.members])
-    expected = (members.mean(0) - 2.0 * members.std(0)).numpy()
-    np.testing.assert_allclose(pess.replay.reward[:n], expected, rtol=1e-5, atol=1e-6)
-    assert (pess.replay.reward[:n] < pess.reward_of(obs, act)).all()  # the members never agree exactly
+    # each member standardised over the replay buffer it relabels, then mean - beta * spread
+    z = (members - members.mean(1, keepdim=True)) / members.std(1, unbiased=False, keepdim=True)
+    expected = (z.mean(0) - 2.0 * z.std(0)).numpy()
+    np.testing.assert_allclose(pess.replay.reward[:n], expected, rtol=1e-4, atol=1e-5)
+    assert (pess.replay.reward[:n] < z.mean(0).numpy()).all()  # the members never agree exactly
     # Off (the default), SAC's reward is the ensemble mean itself, bit for bit.
     m = len(plain.replay)
     assert np.array_equal(plain.replay.reward[:m], plain.reward_of(plain.replay.obs[:m], plain.replay.act[:m]))
+
+
+def test_pessimism_ignores_an_offset_and_a_scale_of_one_member():
+    """A Bradley-Terry member shifted and scaled ranks every pair as before: the spread that the
+    pessimistic reward subtracts must not change with it (and without standardising it does)."""
+    import torch
+
+    from trend_core.reward import pessimistic
+
+    r = torch.randn(3, 500, generator=torch.Generator().manual_seed(0))
+    moved = r.clone()
+    moved[1] = 3.0 * r[1] + 0.5
+
+    def stats(x: torch.Tensor) -> torch.Tensor:
+        return torch.stack([x.mean(1), x.std(1, unbiased=False)])
+
+    torch.testing.assert_close(pessimistic(moved, 1.0, stats(moved)), pessimistic(r, 1.0, stats(r)),
+                               rtol=1e-4, atol=1e-5)
+    assert (pessimistic(moved, 1.0) - pessimistic(r, 1.0)).abs().max() > 0.5
 
 
 def _rounds_on_truth(flip_last: bool) -> dict[str, float]:

@@ -189,9 +189,11 @@ class SACConfig(_Section):
     # the policy turns random; the scale carries no preference information, so it is removed.
     # "none" feeds r_hat as is (PEBBLE).
     reward_normalize: Literal["none", "std"] = "none"
-    # Beyond the paper (0: off): SAC trains on mean - beta * std of the reward ensemble's members
-    # instead of their mean. Where the policy reaches states its labels never covered, r_hat's
-    # models disagree; a pessimistic reward keeps the actor from following one model's error there.
+    # Beyond the paper (0: off): SAC trains on mean - beta * std of the reward ensemble's members,
+    # each standardised over the replay buffer at the relabel (a Bradley-Terry reward's offset and
+    # scale are arbitrary), instead of their mean. Where the policy reaches states its labels never
+    # covered, r_hat's models disagree; a pessimistic reward keeps the actor from following one
+    # model's error there.
     reward_pessimism: float = Field(0.0, ge=0)
     # Beyond the paper (off): LayerNorm after every hidden layer of both critics (RLPD, Ball et al.
     # 2023), which bounds Q's growth when the critic is trained on few or off-distribution samples.

@@ -100,6 +100,8 @@ class TrendLearner:
         self._new_label_agreement: dict[str, float] = {}
         self.labels_seen: set[int] = set()
         self.reward_norm = (0.0, 1.0)  # (shift, scale): SAC's reward = (r_hat - shift) / scale
+        # sac.reward_pessimism: each member's (shift, scale) over replay at the last relabel, (2, K)
+        self.member_norm: torch.Tensor | None = None
         self._round_open = False  # between start_reward and land_reward
         self._frozen_reward: RewardEnsemble | None = None
 
@@ -118,10 +120,11 @@ class TrendLearner:
     @torch.no_grad()
     def reward_of(self, obs: np.ndarray, act: np.ndarray, pessimism: float = 0.0) -> np.ndarray:
         """r_hat: the ensemble-mean learned reward (minus ``pessimism`` standard deviations of the
-        members', see RewardEnsemble.reward)."""
+        standardised members', see RewardEnsemble.reward)."""
         ensemble = self._frozen_reward or self.ensemble  # a round training on another thread: the last reward
         return ensemble.reward(torch.as_tensor(obs, device=self.device),
-                               torch.as_tensor(act, device=self.device), pessimism).cpu().numpy()
+                               torch.as_tensor(act, device=self.device), pessimism,
+                               self.member_norm if pessimism > 0 else None).cpu().numpy()
 
     def sac_reward(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """r_hat as SAC gets it before normalisation: pessimistic when sac.reward_pessimism > 0."""
@@ -245,6 +248,10 @@ class TrendLearner:
         """The round's new reward takes over: relabel replay (and demos) with it."""
         self._frozen_reward, self._round_open = None, False
         self.reward_rounds += 1
+        n = len(self.replay)
+        if self.cfg.sac.reward_pessimism > 0 and n:
+            self.member_norm = self.ensemble.member_stats(torch.as_tensor(self.replay.obs[:n], device=self.device),
+                                                          torch.as_tensor(self.replay.act[:n], device=self.device))
         self.replay.relabel(self.sac_reward)
         if self.cfg.sac.reward_normalize == "std" and len(self.replay):
             r = self.replay.reward[: len(self.replay)]
@@ -416,7 +423,7 @@ class TrendLearner:
             "counters": {k: getattr(self, k) for k in (
                 "env_steps", "reward_rounds", "feedback_used", "queries_asked", "next_query_id",
                 "next_round_at", "policy_version", "learning_from", "update_credit", "labels_trained")},
-            "reward_norm": self.reward_norm,
+            "reward_norm": self.reward_norm, "member_norm": self.member_norm,
             "pending": dict(self.pending), "late": dict(self.late), "labels_seen": sorted(self.labels_seen),
         }
 
@@ -437,6 +444,8 @@ class TrendLearner:
         self.late = dict(s["late"])
         self.labels_seen = set(s["labels_seen"])
         self.reward_norm = tuple(s.get("reward_norm", (0.0, 1.0)))
+        norm = s.get("member_norm")
+        self.member_norm = None if norm is None else norm.to(self.device)
         if self.learning_from is None and self.reward_rounds > 0:  # a checkpoint from before the ledger
             self.learning_from = self.env_steps
 

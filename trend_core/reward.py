@@ -105,14 +105,29 @@ class RewardEnsemble(nn.Module):
         return self._hidden(torch.cat([obs, act], dim=-1), i)
 
     @torch.no_grad()
-    def reward(self, obs: torch.Tensor, act: torch.Tensor, pessimism: float = 0.0) -> torch.Tensor:
+    def reward(self, obs: torch.Tensor, act: torch.Tensor, pessimism: float = 0.0,
+               member_norm: torch.Tensor | None = None) -> torch.Tensor:
         """Ensemble-mean r_hat, used to relabel the replay buffer. With ``pessimism`` = beta > 0
         (beyond the paper, sac.reward_pessimism): mean - beta * std over the members, so the policy
-        is not drawn to where the models disagree, i.e. where their labels did not reach."""
+        is not drawn to where the models disagree, i.e. where their labels did not reach.
+        ``member_norm`` (2, K): each member's (shift, scale) over the replay buffer, applied before
+        the spread is taken. A Bradley-Terry reward is identified only up to an offset and a scale,
+        so raw members differ by constants that carry no disagreement about any state."""
         r = self(obs, act)
-        if pessimism > 0:
-            return r.mean(0) - pessimism * r.std(0)
-        return r.mean(0)
+        return pessimistic(r, pessimism, member_norm) if pessimism > 0 else r.mean(0)
+
+    @torch.no_grad()
+    def member_stats(self, obs: torch.Tensor, act: torch.Tensor, chunk: int = 8192) -> torch.Tensor:
+        """(2, K): each member's mean and standard deviation (floored at 1e-6) over these inputs."""
+        total = torch.zeros(self.k, dtype=torch.float64, device=obs.device)
+        squares = torch.zeros_like(total)
+        for s in range(0, len(obs), chunk):
+            r = self(obs[s:s + chunk], act[s:s + chunk]).double()
+            total += r.sum(1)
+            squares += (r * r).sum(1)
+        mean = total / len(obs)
+        std = (squares / len(obs) - mean * mean).clamp_min(0).sqrt().clamp_min(1e-6)
+        return torch.stack([mean, std]).float()
 
     @torch.no_grad()
     def preference_probs(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
@@ -122,6 +137,14 @@ class RewardEnsemble(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         _stack_member_weights(state_dict, prefix, self.k, len(self.layers))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+def pessimistic(r: torch.Tensor, beta: float, member_norm: torch.Tensor | None = None) -> torch.Tensor:
+    """(K, N) member rewards -> (N,): mean - beta * std over the members, each first standardised
+    by its (shift, scale) in ``member_norm`` (2, K) where given."""
+    if member_norm is not None:
+        r = (r - member_norm[0, :, None]) / member_norm[1, :, None]
+    return r.mean(0) - beta * r.std(0)
 
 
 class _Member:
