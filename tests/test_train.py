@@ -98,6 +98,43 @@ def test_restored_checkpoint_continues_with_identical_actions_and_losses(tmp_pat
     assert any("critic_loss" in r for r in after("straight", "train"))
 
 
+class _Killed(Exception):
+    pass
+
+
+def test_a_run_killed_after_a_checkpoint_resumes_without_a_second_checkpoint_or_evaluation(tmp_path):
+    """Killed between two checkpoints and resumed, a run has the same checkpoints and the same
+    evaluations, once each, as the run that never stopped."""
+    def cfg():
+        return _cfg(total_steps=600, checkpoint_keep=10)
+
+    straight = Trainer(cfg(), tmp_path / "straight", progress=False)
+    straight.train()
+    straight.close()
+    killed = Trainer(cfg(), tmp_path / "killed", progress=False)
+
+    def kill_past_300(_action):
+        if killed.learner.env_steps >= 300:
+            raise _Killed
+    with pytest.raises(_Killed):
+        killed.train(on_step=kill_past_300)
+    killed.close()
+    resumed = Trainer(cfg(), tmp_path / "killed", progress=False)
+    resumed.train(resume=True)
+    resumed.close()
+
+    def ckpts(run):
+        return sorted(p.name for p in (tmp_path / run / "checkpoints").glob("*.pt"))
+
+    def rows(run, kind):
+        return [{k: v for k, v in r.items() if k != "time"} for r in RunFolder(tmp_path / run).read_metrics(kind)]
+
+    assert ckpts("straight") == ckpts("killed") == [f"ckpt_{n:09d}.pt" for n in (200, 400, 600)]
+    assert [r["env_steps"] for r in rows("killed", "eval")] == [0, 200, 400, 600]
+    assert rows("killed", "eval") == rows("straight", "eval")
+    assert [r["env_steps"] for r in rows("killed", "resumed")] == [200]
+
+
 def test_resume_keeps_every_label(tmp_path):
     t = Trainer(_cfg(total_steps=300), tmp_path / "r", progress=False)
     t.train()

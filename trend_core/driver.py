@@ -87,6 +87,9 @@ class Trainer:
         if path is None:
             return False
         self.load_state_dict(RunFolder.load_checkpoint(path))
+        # A checkpoint written before 2026-12-22 holds its own step as the next one due.
+        while self.next_ckpt_at <= self.learner.env_steps:
+            self.next_ckpt_at += self.cfg.train.checkpoint_every
         self.run.truncate_metrics_after(self.learner.env_steps)
         return True
 
@@ -162,8 +165,11 @@ class Trainer:
                 bar.update(lrn.env_steps - before)
                 bar.set_postfix(success=last_eval.get("success_rate"), labels=len(lrn.prefs), refresh=False)
             if lrn.env_steps >= self.next_ckpt_at:
-                self.checkpoint()
+                # The checkpoint holds the next due step, and the evaluation due at this one is done
+                # before it: a run resumed from it then neither checkpoints nor evaluates this step twice.
                 self.next_ckpt_at += cfg.train.checkpoint_every
+                last_eval = self._scheduled_eval() or last_eval
+                self.checkpoint()
         if cfg.train.online:
             last_eval = self._scheduled_eval() or last_eval
             evaluated = self.run.read_metrics("eval")
