@@ -181,8 +181,8 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
         run_dir.mkdir(parents=True, exist_ok=True)
         with open(out / f"{run_dir.name}.log", "ab") as log:
             rc = subprocess.run(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode
-        done = {"rc": rc, "args": args[3:], "wall_s": time.time() - t0, "command": " ".join(args[3:]),
-                "config": want}
+        done = {"rc": rc, "args": args[3:], "wall_s": time.time() - t0 + earlier_parts_s(_metrics(run_dir)),
+                "command": " ".join(args[3:]), "config": want}
         record_path.write_text(json.dumps(done, indent=1))
     if done["rc"] == 0 and final_episodes and done.get("final_episodes") != final_episodes:
         done["final_reeval"] = final_reeval(run_dir, final_episodes)
@@ -323,6 +323,23 @@ def _metrics(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in p.read_text().splitlines()] if p.exists() else []
 
 
+def earlier_parts_s(metrics: list[dict]) -> float:
+    """Training time of the parts of a run before its last resume (0 for a run never resumed).
+    A resumed run's record is written by the process that finished it; the parts before were
+    killed, and its metrics keep each part's rows up to the checkpoint it resumed from, so each
+    part's first-to-last row span is the time that part contributed (its startup aside)."""
+    spans, first, last = 0.0, None, None
+    for row in metrics:
+        if row["kind"] == "resumed":
+            if first is not None:
+                spans += last - first
+            first = last = None
+            continue
+        first = row["time"] if first is None else first
+        last = row["time"]
+    return spans if any(r["kind"] == "resumed" for r in metrics) else 0.0
+
+
 def paired(rows: list[dict], a: str, b: str, key: str = "final_reeval") -> dict | None:
     """Method a minus method b over the seeds both have: mean, standard error, seeds."""
     va = {r["seed"]: r.get(key) for r in rows if r["method"] == a}
@@ -339,7 +356,8 @@ def build_report(rows: list[dict], protocol: str, proto: dict) -> dict:
     """Per method/eps aggregates, paired differences and the summary block for eps = 0.4."""
     table: dict[str, dict] = {}
     key = lambda r: (r["task"], r["eps"], r["method"])  # noqa: E731
-    for (t, e, m), group in itertools.groupby(sorted(rows, key=key), key=key):
+    # seeds in order within a group: a --with-runs report gathers its runs folder by folder
+    for (t, e, m), group in itertools.groupby(sorted(rows, key=lambda r: (*key(r), r["seed"])), key=key):
         g = list(group)
         fr = [r["final_reeval"] for r in g if r.get("final_reeval") is not None]
         fs = [r["final_success"] for r in g if r["final_success"] is not None]

@@ -99,6 +99,10 @@ def test_a_report_fills_in_from_with_runs_only_what_its_own_folder_lacks(tmp_pat
     assert "learn_cpu-anchor-r4" in by[("trend", 0)]["run_dir"]
     assert _seeds(report, "bc") == [0, 1, 2, 3, 4]
     assert by[("oracle", 0)]["final_reeval"] == 1.0
+    # the table lists each method's seeds in order, whichever folder each came from
+    bc = report["table"]["button-press-v3"]["0.4"]["bc"]
+    assert bc["seeds"] == [0, 1, 2, 3, 4]
+    assert bc["final_reeval"] == [by[("bc", s)]["final_reeval"] for s in range(5)]
 
 
 def test_with_methods_keeps_another_protocols_trend_runs_out_of_a_report(tmp_path):
@@ -111,3 +115,13 @@ def test_with_methods_keeps_another_protocols_trend_runs_out_of_a_report(tmp_pat
     assert _seeds(kept, "trend") == [2, 3]
     assert _seeds(kept, "bc") == [0, 1, 2, 3, 4]
     assert kept["summary"]["trend_minus_bc"]["seeds"] == [2, 3]
+
+
+def test_a_resumed_runs_wall_time_counts_the_parts_before_its_resume():
+    """A run killed at a checkpoint and resumed keeps the first part's rows up to that checkpoint;
+    the part's span (rows at t = 100 .. 160 s) is added to the process that finished it."""
+    rows = [{"kind": "bc_pretrain", "time": 100.0}, {"kind": "train", "time": 130.0},
+            {"kind": "eval", "time": 160.0}, {"kind": "resumed", "time": 900.0},
+            {"kind": "train", "time": 910.0}, {"kind": "eval", "time": 950.0}]
+    assert learn.earlier_parts_s(rows) == 60.0
+    assert learn.earlier_parts_s([r for r in rows if r["kind"] != "resumed"]) == 0.0
