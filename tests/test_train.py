@@ -135,6 +135,27 @@ def test_a_run_killed_after_a_checkpoint_resumes_without_a_second_checkpoint_or_
     assert [r["env_steps"] for r in rows("killed", "resumed")] == [200]
 
 
+def test_a_run_resumed_on_another_instruction_set_says_so_and_keeps_the_old_record(tmp_path):
+    """The run's config.json names the machine it started on; a resume on a CPU whose kernels use
+    another instruction set (an fp32 run's bits depend on it) is named in the resumed record."""
+    run = tmp_path / "r"
+    t = Trainer(_cfg(total_steps=200), run, progress=False)
+    t.train()
+    t.close()
+    doc = json.loads((run / "config.json").read_text())
+    isa = doc["provenance"]["device"]["isa"]
+    doc["provenance"]["device"]["isa"] = "AVX512_ELSEWHERE"
+    (run / "config.json").write_text(json.dumps(doc))
+    with pytest.warns(UserWarning, match="resumed on another machine.*AVX512_ELSEWHERE -> "):
+        again = Trainer(_cfg(total_steps=300), run, progress=False)
+        again.train()
+        again.close()
+    assert RunFolder(run).read_metrics("resumed")[-1]["changed"] == ["train.total_steps", "machine.isa"]
+    assert json.loads((run / "config.json").read_text())["provenance"]["device"]["isa"] == isa
+    kept = json.loads((run / "config.before_200.json").read_text())
+    assert kept["provenance"]["device"]["isa"] == "AVX512_ELSEWHERE"
+
+
 def test_resume_keeps_every_label(tmp_path):
     t = Trainer(_cfg(total_steps=300), tmp_path / "r", progress=False)
     t.train()

@@ -78,15 +78,34 @@ class RunFolder:
         so the folder always names the settings its latest steps ran with."""
         path = self.path / "config.json"
         try:
-            old = config_sections(json.loads(path.read_text()), type(cfg))
+            doc = json.loads(path.read_text())
         except (FileNotFoundError, json.JSONDecodeError):
-            old = {}
-        changed = sorted(_changed_keys(old, cfg.model_dump(mode="json")))
+            doc = {}
+        changed = sorted(_changed_keys(config_sections(doc, type(cfg)), cfg.model_dump(mode="json")))
+        changed += self._machine_changes(doc, cfg, device)
         if changed:
             if path.exists():
                 os.replace(path, self.path / f"config.before_{env_steps}.json")
             self.write_config(cfg, device)
         return changed
+
+    def _machine_changes(self, doc: dict, cfg, device: str | None) -> list[str]:
+        """``machine.<field>`` for each field of the stored device record (device, model name, bf16
+        in hardware, the CPU's kernel instruction set) that differs here. A run resumed on another
+        instruction set goes on, but its later steps reproduce bit for bit on neither machine."""
+        import warnings
+
+        from trend_core.learner import resolve_device
+        from trend_core.provenance import device_info
+
+        old = (doc.get("provenance") or {}).get("device") or {}
+        now = device_info(device or str(resolve_device(cfg.train.device)))
+        fields = [k for k in sorted(old) if k in now and old[k] != now[k]]
+        if fields:
+            what = ", ".join(f"{k} {old[k]} -> {now[k]}" for k in fields)
+            warnings.warn(f"{self.path}: resumed on another machine ({what}); its steps from here will not "
+                          "reproduce bit for bit on either", stacklevel=3)
+        return [f"machine.{k}" for k in fields]
 
     def log(self, kind: str, **fields: Any) -> None:
         self.metrics.log(kind, fields)
