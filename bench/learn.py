@@ -337,7 +337,7 @@ def earlier_parts_s(metrics: list[dict]) -> float:
             continue
         first = row["time"] if first is None else first
         last = row["time"]
-    return spans if any(r["kind"] == "resumed" for r in metrics) else 0.0
+    return spans  # only a part that a resume row closes counts: the last (finishing) part never does
 
 
 def paired(rows: list[dict], a: str, b: str, key: str = "final_reeval") -> dict | None:

@@ -76,30 +76,32 @@ class RunFolder:
         """On a resume: the settings (dotted keys) that differ from the stored config.json. Where any
         do, the old file is kept as ``config.before_<env_steps>.json`` and config.json is rewritten,
         so the folder always names the settings its latest steps ran with."""
+        from trend_core.learner import resolve_device
+
+        device = device or str(resolve_device(cfg.train.device))
         path = self.path / "config.json"
         try:
             doc = json.loads(path.read_text())
         except (FileNotFoundError, json.JSONDecodeError):
             doc = {}
         changed = sorted(_changed_keys(config_sections(doc, type(cfg)), cfg.model_dump(mode="json")))
-        changed += self._machine_changes(doc, cfg, device)
+        changed += self._machine_changes(doc, device)
         if changed:
             if path.exists():
                 os.replace(path, self.path / f"config.before_{env_steps}.json")
             self.write_config(cfg, device)
         return changed
 
-    def _machine_changes(self, doc: dict, cfg, device: str | None) -> list[str]:
+    def _machine_changes(self, doc: dict, device: str) -> list[str]:
         """``machine.<field>`` for each field of the stored device record (device, model name, bf16
         in hardware, the CPU's kernel instruction set) that differs here. A run resumed on another
         instruction set goes on, but its later steps reproduce bit for bit on neither machine."""
         import warnings
 
-        from trend_core.learner import resolve_device
         from trend_core.provenance import device_info
 
         old = (doc.get("provenance") or {}).get("device") or {}
-        now = device_info(device or str(resolve_device(cfg.train.device)))
+        now = device_info(device)
         fields = [k for k in sorted(old) if k in now and old[k] != now[k]]
         if fields:
             what = ", ".join(f"{k} {old[k]} -> {now[k]}" for k in fields)
