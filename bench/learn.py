@@ -117,6 +117,16 @@ PROTOCOLS = {
                       "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
                       "steps": 100_000, "parallel": 2, "final_episodes": 100,
                       "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4"]},
+    # The same with a pessimistic reward (2026-12-22, sac.reward_pessimism = 1): SAC trains on the reward
+    # models' mean minus one spread of the members, each standardised over the replay buffer first, so
+    # the policy is not led where r_hat's models disagree. Its seed-1 screen ended at 89% where the
+    # protocol's own seed 1 collapsed to 13% on the same CPU (README, "Two policy-side levers").
+    # The oracle and BC never use r_hat, so their runs are cpu-anchor's.
+    "cpu-anchor-r4-pess": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+                           "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
+                           "steps": 100_000, "parallel": 2, "final_episodes": 100,
+                           "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4",
+                                   "sac.reward_pessimism=1.0"]},
     # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,600 in 38 rounds. At
     # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,800
     # are worth ~150 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.
