@@ -125,3 +125,23 @@ def test_a_resumed_runs_wall_time_counts_the_parts_before_its_resume():
             {"kind": "train", "time": 910.0}, {"kind": "eval", "time": 950.0}]
     assert learn.earlier_parts_s(rows) == 60.0
     assert learn.earlier_parts_s([r for r in rows if r["kind"] != "resumed"]) == 0.0
+
+
+def _protocol_sets(protocol: str, method: str, seed: int) -> list[str]:
+    return [f"run={method}", "env.task=button-press-v3", "teacher.eps=0.4", f"train.seed={seed}",
+            *learn.PROTOCOLS[protocol]["set"], *learn.METHODS[method]]
+
+
+def test_the_pessimism_protocols_committed_runs_ran_with_its_settings():
+    """The seeds in learn_cpu-anchor-r4-pess/ were started as cpu-anchor-r4 runs with
+    --set sac.reward_pessimism=1.0; they are that protocol's runs (a re-run with --protocol
+    cpu-anchor-r4-pess reads them back instead of training again), and not cpu-anchor-r4's."""
+    import json
+
+    folders = sorted((RUNS / "learn_cpu-anchor-r4-pess").glob("trend_*"))
+    assert len(folders) >= 3
+    for folder in folders:
+        seed = int(folder.name.rsplit("_s", 1)[1])
+        recorded = learn.recorded_config(json.loads((folder / "bench_run.json").read_text()))
+        assert recorded == _want(_protocol_sets("cpu-anchor-r4-pess", "trend", seed))
+        assert recorded != _want(_protocol_sets("cpu-anchor-r4", "trend", seed))
