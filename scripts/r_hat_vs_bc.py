@@ -5,6 +5,12 @@ returns under the true reward and under the checkpoint's r_hat, with their succe
     policy's r_hat return above the BC policy's, true return / success below: r_hat is exploited
     policy's r_hat return below the BC policy's: SAC is not (yet) maximising r_hat
 
+r_hat_return is the members' mean; r_sac_return the reward SAC trains on (sac.reward_pessimism's mean
+minus spread of the standardised members, sac.reward_normalize), which can rank them otherwise;
+r_sac_discounted that reward discounted by sac.discount from the first step (what SAC maximises: the
+first ~100 steps weigh most), and for the online actor q_start, its critic's value of that first
+step (what the critic should say, entropy bonus aside).
+
     .venv/bin/python scripts/r_hat_vs_bc.py RUN_DIR 60000 90000 [--episodes 8] [--per-episode]
 
 --per-episode adds each episode's object position (obs[4:7]), final hand position (obs[:3]) and the
@@ -48,7 +54,7 @@ from trend_core.runfolder import RunFolder, config_sections  # noqa: E402
 
 def rollouts(lrn: TrendLearner, actor, env, episodes: int, per_episode: bool = False,
              fresh: RewardEnsemble | None = None) -> dict:
-    rows, detail, fresh_returns = [], [], []
+    rows, detail, fresh_returns, sac_returns, q_starts, mc_starts = [], [], [], [], [], []
     for _ in range(episodes):
         obs, done, obs_l, act_l, ret, ok = env.reset(), False, [], [], 0.0, False
         while not done:
@@ -63,6 +69,15 @@ def rollouts(lrn: TrendLearner, actor, env, episodes: int, per_episode: bool = F
             each = lrn.ensemble(o, a).numpy()  # (K, T) per-member rewards
             if fresh is not None:
                 fresh_returns.append(float(fresh(o, a).mean(0).sum()))
+        # what SAC trains on: pessimistic (sac.reward_pessimism) and normalised as the run's replay was
+        r_sac = lrn.policy_reward(o.numpy(), a.numpy())
+        sac_returns.append(float(r_sac.sum()))
+        # the critic values the online actor's continuation: only for that actor's own rollouts is its
+        # value of the first step comparable with the discounted return that followed
+        if actor is lrn.sac.actor:
+            with torch.no_grad():
+                q_starts.append(float(lrn.sac.critic(o[:1], a[:1]).min(0).values))
+        mc_starts.append(float((lrn.cfg.sac.discount ** np.arange(len(r_sac)) * r_sac).sum()))
         rows.append((ret, float(ok), float(each.mean(0).sum())))
         if per_episode:
             detail.append({"object": np.round(obs_l[0][4:7], 3).tolist(), "hand_end": np.round(obs[:3], 3).tolist(),
@@ -71,7 +86,9 @@ def rollouts(lrn: TrendLearner, actor, env, episodes: int, per_episode: bool = F
                            "member_spread": round(float(each.std(0).mean()), 4),
                            **({"r_hat_fresh": round(fresh_returns[-1], 1)} if fresh is not None else {})})
     true, success, hat = np.array(rows).mean(0)
-    out = {"true_return": float(true), "success": float(success), "r_hat_return": float(hat)}
+    out = {"true_return": float(true), "success": float(success), "r_hat_return": float(hat),
+           "r_sac_return": float(np.mean(sac_returns)), "r_sac_discounted": float(np.mean(mc_starts)),
+           **({"q_start": float(np.mean(q_starts))} if q_starts else {})}
     if fresh is not None:
         out["r_hat_fresh_return"] = float(np.mean(fresh_returns))
     return {**out, "episodes": detail} if per_episode else out
