@@ -69,6 +69,8 @@ FP32 = ["sac.bf16=false", "reward.bf16=false"]
 # to one pass over 3,800): 0.24x the reward training of 10 epochs over every label every round.
 CPU_PROTOCOL = [*CPU_PROTOCOL_UNCAPPED, "reward.max_round_pairs=5000"]
 MOVING_ANCHOR = ["sac.actor_avg_tau=0.0001", "bc.prior_anchor=averaged"]
+# cpu-anchor-r4: the moving anchor with fresh reward models every 4th round; the base of its variants
+ANCHOR_R4 = [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4"]
 
 PROTOCOLS = {
     # 2-core CPU, the earlier protocol: Button-Press, eps 0.4, 1 demo, 20k env steps. The first 5k act
@@ -116,7 +118,7 @@ PROTOCOLS = {
     "cpu-anchor-r4": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
                       "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
                       "steps": 100_000, "parallel": 2, "final_episodes": 100,
-                      "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4"]},
+                      "set": ANCHOR_R4},
     # The same with a pessimistic reward (2026-12-22, sac.reward_pessimism = 1): SAC trains on the reward
     # models' mean minus one spread of the members, each standardised over the replay buffer first, so
     # the policy is not led where r_hat's models disagree. Its seed-1 screen ended at 89% where the
@@ -125,16 +127,14 @@ PROTOCOLS = {
     "cpu-anchor-r4-pess": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
                            "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
                            "steps": 100_000, "parallel": 2, "final_episodes": 100,
-                           "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4",
-                                   "sac.reward_pessimism=1.0"]},
+                           "set": [*ANCHOR_R4, "sac.reward_pessimism=1.0"]},
     # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,600 in 38 rounds. At
     # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,800
     # are worth ~150 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.
     "cpu-anchor-r4-q200": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
                            "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
                            "steps": 100_000, "parallel": 2, "final_episodes": 100,
-                           "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4",
-                                   "query.per_round=200", "query.budget=8000"]},
+                           "set": [*ANCHOR_R4, "query.per_round=200", "query.budget=8000"]},
     # Its first runs: bf16 autocast (protocol-base.toml's setting) on a CPU with AMX, 10 epochs over
     # every label every round (bench/results/learn_cpu-bf16.json).
     "cpu-bf16": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
@@ -176,8 +176,7 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
     its final policy on ``final_episodes`` fresh episodes (and, with ``checkpoint_curve``, every
     checkpoint it kept)."""
     run_dir = out / run_name(method, task, eps, seed)
-    sets = [f"run={method}", f"env.task={task}", f"teacher.eps={eps}", f"train.seed={seed}", *extra,
-            *METHODS[method], *method_extras(method, extra)]
+    sets = run_sets(method, task, eps, seed, extra)
     args = [sys.executable, "-m", "services.cli", "train", "-c", str(ROOT / config), "--run-dir", str(run_dir),
             "--steps", str(steps), "--no-progress"]
     for s in sets:
@@ -207,6 +206,12 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
         done["reeval_curve_online"] = checkpoint_reevals(run_dir, final_episodes, online=True)
         record_path.write_text(json.dumps(done, indent=1))
     return {"method": method, "task": task, "eps": eps, "seed": seed, "run_dir": str(run_dir), **done}
+
+
+def run_sets(method: str, task: str, eps: float, seed: int, extra: list[str]) -> list[str]:
+    """The --set items of one run of the grid: its cell, the protocol's settings, then the method's."""
+    return [f"run={method}", f"env.task={task}", f"teacher.eps={eps}", f"train.seed={seed}", *extra,
+            *METHODS[method], *method_extras(method, extra)]
 
 
 def resolved_config(config: Path, sets: list[str], steps: int) -> dict:

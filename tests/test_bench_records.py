@@ -1,6 +1,7 @@
 """bench/learn.py reuses a finished run only when it ran with the settings asked for now, also when
 its record was written before config keys were renamed or new (off-by-default) options added."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -128,16 +129,13 @@ def test_a_resumed_runs_wall_time_counts_the_parts_before_its_resume():
 
 
 def _protocol_sets(protocol: str, method: str, seed: int) -> list[str]:
-    return [f"run={method}", "env.task=button-press-v3", "teacher.eps=0.4", f"train.seed={seed}",
-            *learn.PROTOCOLS[protocol]["set"], *learn.METHODS[method]]
+    return learn.run_sets(method, "button-press-v3", 0.4, seed, learn.PROTOCOLS[protocol]["set"])
 
 
 def test_the_pessimism_protocols_committed_runs_ran_with_its_settings():
     """The seeds in learn_cpu-anchor-r4-pess/ were started as cpu-anchor-r4 runs with
     --set sac.reward_pessimism=1.0; they are that protocol's runs (a re-run with --protocol
     cpu-anchor-r4-pess reads them back instead of training again), and not cpu-anchor-r4's."""
-    import json
-
     folders = sorted((RUNS / "learn_cpu-anchor-r4-pess").glob("trend_*"))
     assert len(folders) >= 3
     for folder in folders:
