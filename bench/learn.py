@@ -128,6 +128,15 @@ PROTOCOLS = {
                            "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
                            "steps": 100_000, "parallel": 2, "final_episodes": 100,
                            "set": [*ANCHOR_R4, "sac.reward_pessimism=1.0"]},
+    # The same with a small constant pull towards the frozen BC policy beside the moving anchor's
+    # (2026-12-22, bc.frozen_prior_weight = 0.02), so nothing leads the policy far below the policy it
+    # started from. Its seed-1 screen ended at 73% where the protocol's own seed 1 collapsed to 13% on
+    # the same CPU. Unlike the pessimism, it acts on the oracle too (its BC prior), so the oracle is
+    # this protocol's own; BC never trains SAC, so its runs are cpu-anchor's.
+    "cpu-anchor-r4-fp": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+                         "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
+                         "steps": 100_000, "parallel": 2, "final_episodes": 100,
+                         "set": [*ANCHOR_R4, "bc.frozen_prior_weight=0.02"]},
     # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,600 in 38 rounds. At
     # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,800
     # are worth ~150 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.

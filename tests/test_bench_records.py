@@ -143,3 +143,16 @@ def test_the_pessimism_protocols_committed_runs_ran_with_its_settings():
         recorded = learn.recorded_config(json.loads((folder / "bench_run.json").read_text()))
         assert recorded == _want(_protocol_sets("cpu-anchor-r4-pess", "trend", seed))
         assert recorded != _want(_protocol_sets("cpu-anchor-r4", "trend", seed))
+
+
+def test_the_frozen_pull_protocols_committed_runs_ran_with_its_settings():
+    """The TREND seeds in learn_cpu-anchor-r4-fp/ were started as cpu-anchor-r4 runs with
+    --set bc.frozen_prior_weight=0.02 (seed 1 from a screen) or with --protocol cpu-anchor-r4-fp;
+    either way they are that protocol's runs, and not cpu-anchor-r4's."""
+    folders = sorted((RUNS / "learn_cpu-anchor-r4-fp").glob("trend_*"))
+    assert len(folders) >= 3
+    for folder in folders:
+        seed = int(folder.name.rsplit("_s", 1)[1])
+        recorded = learn.recorded_config(json.loads((folder / "bench_run.json").read_text()))
+        assert recorded == _want(_protocol_sets("cpu-anchor-r4-fp", "trend", seed))
+        assert recorded != _want(_protocol_sets("cpu-anchor-r4", "trend", seed))
