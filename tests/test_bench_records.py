@@ -5,6 +5,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 
@@ -132,27 +134,17 @@ def _protocol_sets(protocol: str, method: str, seed: int) -> list[str]:
     return learn.run_sets(method, "button-press-v3", 0.4, seed, learn.PROTOCOLS[protocol]["set"])
 
 
-def test_the_pessimism_protocols_committed_runs_ran_with_its_settings():
-    """The seeds in learn_cpu-anchor-r4-pess/ were started as cpu-anchor-r4 runs with
-    --set sac.reward_pessimism=1.0; they are that protocol's runs (a re-run with --protocol
-    cpu-anchor-r4-pess reads them back instead of training again), and not cpu-anchor-r4's."""
-    folders = sorted((RUNS / "learn_cpu-anchor-r4-pess").glob("trend_*"))
+@pytest.mark.parametrize("protocol", ["cpu-anchor-r4-pess", "cpu-anchor-r4-fp"])
+def test_a_variant_protocols_committed_runs_ran_with_its_settings(protocol):
+    """The TREND seeds in learn_cpu-anchor-r4-pess/ and learn_cpu-anchor-r4-fp/ were started as
+    cpu-anchor-r4 runs with --set sac.reward_pessimism=1.0 or --set bc.frozen_prior_weight=0.02
+    (some from screens, some under the variant's own name); either way they are that variant's runs
+    (a re-run with --protocol <variant> reads them back instead of training again), and not
+    cpu-anchor-r4's."""
+    folders = sorted((RUNS / f"learn_{protocol}").glob("trend_*"))
     assert len(folders) >= 3
     for folder in folders:
         seed = int(folder.name.rsplit("_s", 1)[1])
         recorded = learn.recorded_config(json.loads((folder / "bench_run.json").read_text()))
-        assert recorded == _want(_protocol_sets("cpu-anchor-r4-pess", "trend", seed))
-        assert recorded != _want(_protocol_sets("cpu-anchor-r4", "trend", seed))
-
-
-def test_the_frozen_pull_protocols_committed_runs_ran_with_its_settings():
-    """The TREND seeds in learn_cpu-anchor-r4-fp/ were started as cpu-anchor-r4 runs with
-    --set bc.frozen_prior_weight=0.02 (seed 1 from a screen) or with --protocol cpu-anchor-r4-fp;
-    either way they are that protocol's runs, and not cpu-anchor-r4's."""
-    folders = sorted((RUNS / "learn_cpu-anchor-r4-fp").glob("trend_*"))
-    assert len(folders) >= 3
-    for folder in folders:
-        seed = int(folder.name.rsplit("_s", 1)[1])
-        recorded = learn.recorded_config(json.loads((folder / "bench_run.json").read_text()))
-        assert recorded == _want(_protocol_sets("cpu-anchor-r4-fp", "trend", seed))
+        assert recorded == _want(_protocol_sets(protocol, "trend", seed))
         assert recorded != _want(_protocol_sets("cpu-anchor-r4", "trend", seed))
