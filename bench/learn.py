@@ -72,6 +72,15 @@ MOVING_ANCHOR = ["sac.actor_avg_tau=0.0001", "bc.prior_anchor=averaged"]
 # cpu-anchor-r4: the moving anchor with fresh reward models every 4th round; the base of its variants
 ANCHOR_R4 = [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR, "reward.reinit_every=4"]
 
+
+def cpu_grid(sets: list[str]) -> dict:
+    """A 100k-step CPU protocol's grid: Button-Press, eps 0.4, five seeds of every method, two runs
+    at a time, each final policy (and checkpoint) re-evaluated on 100 episodes; only the settings vary."""
+    return {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
+            "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
+            "steps": 100_000, "parallel": 2, "final_episodes": 100, "set": sets}
+
+
 PROTOCOLS = {
     # 2-core CPU, the earlier protocol: Button-Press, eps 0.4, 1 demo, 20k env steps. The first 5k act
     # with the BC policy, then 200 queries every 2.5k steps (1,200 labels). SAC's initial temperature
@@ -98,57 +107,38 @@ PROTOCOLS = {
     # one without them, so a protocol in bf16 could only be run on some machines. Carried reward
     # rounds capped at 5,000 pair visits (reward.max_round_pairs): on seed 0 the same clean ratio and
     # r_hat-true correlation as 10 epochs over every label, in 53 min instead of ~95.
-    "cpu": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
-            "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"], "steps": 100_000,
-            "parallel": 2, "final_episodes": 100, "set": [*CPU_PROTOCOL, *FP32]},
+    "cpu": cpu_grid([*CPU_PROTOCOL, *FP32]),
     # The same with the prior's anchor moving (2026-12-21): a Polyak average of the actor's weights
     # (sac.actor_avg_tau = 1e-4, ~10k updates) is the evaluated and deployed policy, and the prior's
     # 0.1 floor pulls towards it instead of the frozen BC policy, so the floor limits how fast the
     # policy moves, not where it may go. The frozen anchor held the oracle at ~81%; this one let it
     # end at 100% on seeds 0 and 1 (README, "A moving anchor and an averaged actor").
-    "cpu-anchor": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
-                   "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
-                   "steps": 100_000, "parallel": 2, "final_episodes": 100,
-                   "set": [*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR]},
+    "cpu-anchor": cpu_grid([*CPU_PROTOCOL, *FP32, *MOVING_ANCHOR]),
     # The same with fresh reward models every 4th round (reward.reinit_every = 4, 2026-12-21), for
     # every method alike: with the moving anchor the carried models of cpu-anchor lagged the policy
     # (TREND seed 0 ended below its BC policy); fresh ones trained on every label so far follow it
     # (README, "Fresh reward models every fourth round"). The oracle and BC never train r_hat, so
     # their runs are cpu-anchor's, bit for bit.
-    "cpu-anchor-r4": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
-                      "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
-                      "steps": 100_000, "parallel": 2, "final_episodes": 100,
-                      "set": ANCHOR_R4},
+    "cpu-anchor-r4": cpu_grid(ANCHOR_R4),
     # The same with a pessimistic reward (2026-12-22, sac.reward_pessimism = 1): SAC trains on the reward
     # models' mean minus one spread of the members, each standardised over the replay buffer first, so
     # the policy is not led where r_hat's models disagree. Its seed-1 screen ended at 89% where the
     # protocol's own seed 1 collapsed to 13% on the same CPU (README, "Two policy-side levers").
     # The oracle and BC never use r_hat, so their runs are cpu-anchor's.
-    "cpu-anchor-r4-pess": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
-                           "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
-                           "steps": 100_000, "parallel": 2, "final_episodes": 100,
-                           "set": [*ANCHOR_R4, "sac.reward_pessimism=1.0"]},
+    "cpu-anchor-r4-pess": cpu_grid([*ANCHOR_R4, "sac.reward_pessimism=1.0"]),
     # The same with a small constant pull towards the frozen BC policy beside the moving anchor's
     # (2026-12-22, bc.frozen_prior_weight = 0.02), so nothing leads the policy far below the policy it
     # started from. Its seed-1 screen ended at 73% where the protocol's own seed 1 collapsed to 13% on
     # the same CPU. Unlike the pessimism, it acts on the oracle too (its BC prior), so the oracle is
     # this protocol's own; BC never trains SAC, so its runs are cpu-anchor's.
-    "cpu-anchor-r4-fp": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
-                         "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
-                         "steps": 100_000, "parallel": 2, "final_episodes": 100,
-                         "set": [*ANCHOR_R4, "bc.frozen_prior_weight=0.02"]},
+    "cpu-anchor-r4-fp": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02"]),
     # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,600 in 38 rounds. At
     # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,800
     # are worth ~150 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.
-    "cpu-anchor-r4-q200": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
-                           "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
-                           "steps": 100_000, "parallel": 2, "final_episodes": 100,
-                           "set": [*ANCHOR_R4, "query.per_round=200", "query.budget=8000"]},
+    "cpu-anchor-r4-q200": cpu_grid([*ANCHOR_R4, "query.per_round=200", "query.budget=8000"]),
     # Its first runs: bf16 autocast (protocol-base.toml's setting) on a CPU with AMX, 10 epochs over
     # every label every round (bench/results/learn_cpu-bf16.json).
-    "cpu-bf16": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
-                 "seeds": [0, 1, 2, 3, 4], "methods": ["trend", "pebble", "oracle", "bc", "rime"],
-                 "steps": 100_000, "parallel": 2, "final_episodes": 100, "set": CPU_PROTOCOL_UNCAPPED},
+    "cpu-bf16": cpu_grid(CPU_PROTOCOL_UNCAPPED),
     # fp32, 10 epochs over every label every round: the screen of reward.max_round_pairs' baseline.
     "cpu-uncapped": {"config": "configs/protocol-base.toml", "tasks": ["button-press-v3"], "eps": [0.4],
                      "seeds": [0], "methods": ["trend"], "steps": 100_000, "parallel": 2, "final_episodes": 100,
