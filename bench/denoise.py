@@ -304,6 +304,11 @@ def main_checkpoint(args) -> dict:
     if args.quick:
         n, args.seeds = min(n, 300), 1
     keep = (prefs["y"][:n] >= 0) & ~np.isnan(prefs["y_true"][:n])  # answered pairs whose truth is known
+    if args.replay and run_reward.get("demo_pairs"):
+        # reward.demo_pairs sit between the rounds' labels and carry no truth: a replay would train
+        # on the labels alone and not retrace the run
+        raise SystemExit(f"{args.checkpoint}: --replay cannot retrace a run with reward.demo_pairs; "
+                         "use --checkpoint without --replay (the labeller's labels only)")
     obs, act, y, y_true = (prefs[k][:n][keep] for k in ("obs", "act", "y", "y_true"))
     if not len(y):
         raise SystemExit(f"{args.checkpoint}: no labelled pairs with a known true preference")

@@ -132,6 +132,12 @@ PROTOCOLS = {
     # the same CPU. Unlike the pessimism, it acts on the oracle too (its BC prior), so the oracle is
     # this protocol's own; BC never trains SAC, so its runs are cpu-anchor's.
     "cpu-anchor-r4-fp": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02"]),
+    # The same with free demo-vs-agent preference pairs (2026-12-22, reward.demo_pairs = 100 a round,
+    # as many as the labeller's): the demo window at the agent segment's episode step, the demo
+    # preferred, trusted outside the selector (Ibarz et al. 2018). At 20k steps of a cpu-anchor-r4-fp run
+    # 95% of such pairs agreed with the true returns, against the teacher's 60%. Every method with demos
+    # gets them alike; the oracle and BC never train r_hat, so theirs are cpu-anchor-r4-fp's and cpu-anchor's.
+    "cpu-anchor-r4-fp-dp": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "reward.demo_pairs=100"]),
     # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,600 in 38 rounds. At
     # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,800
     # are worth ~150 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.

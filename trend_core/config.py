@@ -99,6 +99,16 @@ class RewardConfig(_Section):
     # cpu-anchor screen's r_hat-true correlation fell from 0.86 to 0.45 while the policy moved).
     recent_labels: int = Field(0, ge=0)
     recent_epochs: int = Field(0, ge=0)
+    # Beyond the paper (0: off): each round also adds this many (demo segment, agent segment) pairs
+    # labelled "the demo is preferred", as Ibarz et al. 2018 did with demonstrations in Atari. The agent
+    # segment is drawn from the query pool and the demo window starts at the same episode step, so
+    # the pair compares the same phase of the task. They are free (no query budget) and trusted, as
+    # the paper trusts its demos: always trained on, outside the selector (its keep-rate and statistics
+    # see only the labeller's pairs); they count in neither labels_total nor the clean ratio (their
+    # agreement with the true returns is logged apart, demo_pairs_true). At eps = 0.4 a teacher label
+    # carries (1 - 2 eps)^2 = 4% of a clean label's information; 95% of such pairs agreed with the
+    # true returns at 20k steps of a Button-Press run (BC policy, 60% success).
+    demo_pairs: int = Field(0, ge=0)
 
     @model_validator(mode="after")
     def _recent_pair(self) -> RewardConfig:
@@ -328,6 +338,12 @@ class TrendConfig(_Section):
         if self.bc.frozen_prior_weight > 0 and self.bc.prior_anchor != "averaged":
             raise ValueError("bc.frozen_prior_weight > 0 needs bc.prior_anchor = 'averaged' (with the 'bc' "
                              "anchor the prior term already pulls towards the frozen BC policy)")
+        return self
+
+    @model_validator(mode="after")
+    def _demo_pairs_need_demos(self) -> TrendConfig:
+        if self.reward.demo_pairs > 0 and self.num_demos == 0:
+            raise ValueError("reward.demo_pairs > 0 needs demonstrations (bc.enabled and demos.num_demos > 0)")
         return self
 
     @property

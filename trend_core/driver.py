@@ -160,10 +160,10 @@ class Trainer:
             before = lrn.env_steps
             ep = self.run_episode(on_step)
             self.run.log("train", env_steps=lrn.env_steps, episode=self.episode, updates=lrn.sac.updates,
-                         labels=len(lrn.prefs), **ep, **as_floats(self.last_update))
+                         labels=lrn.prefs.labels, **ep, **as_floats(self.last_update))
             if bar is not None:
                 bar.update(lrn.env_steps - before)
-                bar.set_postfix(success=last_eval.get("success_rate"), labels=len(lrn.prefs), refresh=False)
+                bar.set_postfix(success=last_eval.get("success_rate"), labels=lrn.prefs.labels, refresh=False)
             if lrn.env_steps >= self.next_ckpt_at:
                 # The checkpoint holds the next due step, and the evaluation due at this one is done
                 # before it: a run resumed from it then neither checkpoints nor evaluates this step twice.
@@ -178,7 +178,7 @@ class Trainer:
         path = self.checkpoint()
         if bar is not None:
             bar.close()
-        return {"env_steps": lrn.env_steps, "updates": lrn.sac.updates, "labels": len(lrn.prefs),
+        return {"env_steps": lrn.env_steps, "updates": lrn.sac.updates, "labels": lrn.prefs.labels,
                 "checkpoint": str(path), **last_eval}
 
     def _scheduled_eval(self) -> dict[str, float] | None:

@@ -67,8 +67,15 @@ class TrendLearner:
         self.pool = SegmentPool(cfg.query.pool_episodes)
         qc = cfg.query
         capacity = max(qc.budget, qc.per_round) + qc.per_round
+        # reward.demo_pairs: room for them in every round the budget allows, and one more
+        capacity += rc.demo_pairs * (-(-qc.budget // qc.per_round) + 1)
         self.prefs = PreferenceDataset(obs_dim, act_dim, rc.segment_length, capacity)
         self.demos = demos if demos is not None and len(demos) > 0 else None
+        if rc.demo_pairs and self.demos is None:
+            raise ValueError("reward.demo_pairs > 0 needs demonstrations, and this learner has none")
+        self.demo_rng = np.random.default_rng([seed, 1_2018])  # its own: the pairs never move other draws
+        self._round_labels = 0  # labels (demo pairs left out) in the last round opened
+        self._round_demo: dict[str, float] = {}
         self.expert: ReplayBuffer | None = None
         if self.demos is not None:
             t = self.demos.transitions()
@@ -238,11 +245,42 @@ class TrendLearner:
         self._round_open = True
         if background:
             self._frozen_reward = copy.deepcopy(self.ensemble)
+        self._new_label_agreement = self.new_label_agreement(self.labels_trained, len(self.prefs))
+        self._round_demo = self.add_demo_pairs(self.cfg.reward.demo_pairs)
         data = LabelPrefix(self.prefs)
-        self._new_label_agreement = self.new_label_agreement(self.labels_trained, len(data))
+        self._round_labels = data.labels
         self.labels_trained = len(data)
         fresh = self.reward_trainer.start_round(len(data))
         return lambda: self.reward_trainer.run_round(data, fresh)
+
+    def add_demo_pairs(self, n: int) -> dict[str, float]:
+        """reward.demo_pairs: ``n`` pairs of (a demo window, a pool segment that starts at the same
+        episode step), labelled "the demo is preferred", the demo on a random side (Ibarz et al. 2018
+        label demonstrations as preferred to the agent's clips). Their truth is not stored (they stay
+        out of the clean ratio, which measures the labeller's labels); the share that the true returns
+        agree with is returned for the round's record."""
+        n = min(n, self.prefs.capacity - len(self.prefs))
+        ids = self.pool.ids()
+        if n <= 0 or self.demos is None or len(ids) == 0:
+            return {}
+        L = self.cfg.reward.segment_length
+        rng = self.demo_rng
+        agent = [self.pool.get(int(i)) for i in rng.choice(ids, n, replace=len(ids) < n)]
+        which = rng.integers(len(self.demos), size=n)
+        demo_first = rng.random(n) < 0.5
+        obs = np.empty((n, 2, L, self.obs_dim), np.float32)
+        act = np.empty((n, 2, L, self.act_dim), np.float32)
+        agree = np.empty(n, bool)
+        for j, (seg, d) in enumerate(zip(agent, which, strict=True)):
+            d_obs, d_act, d_rew = self.demos.obs[d], self.demos.actions[d], self.demos.rewards[d]
+            t0 = min(seg.t0, len(d_act) - L)  # the same phase of the task (a shorter demo: its last window)
+            a, b = (0, 1) if demo_first[j] else (1, 0)
+            obs[j, a], act[j, a] = d_obs[t0:t0 + L], d_act[t0:t0 + L]
+            obs[j, b], act[j, b] = seg.obs[:-1], seg.actions
+            agree[j] = float(d_rew[t0:t0 + L].sum()) > seg.true_return
+        y = np.where(demo_first, 0.0, 1.0).astype(np.float32)  # y: P[the second is preferred]
+        self.prefs.add(obs, act, y, None, demo=True)
+        return {"demo_pairs": float(n), "demo_pairs_true": float(agree.mean())}
 
     def land_reward(self, stats: RoundStats) -> RoundStats:
         """The round's new reward takes over: relabel replay (and demos) with it."""
@@ -306,7 +344,9 @@ class TrendLearner:
                 "reward_acc": stats.train_acc, "reward_loss": stats.loss,
                 "selected_frac": stats.selected_frac, "clean_ratio": stats.clean_ratio,
                 "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
-                "labels_total": stats.labels, **self._new_label_agreement, **self.reward_quality()}
+                "labels_total": self._round_labels, **self._round_demo,
+                **({"demo_pairs_total": self.prefs.n_demo} if self.cfg.reward.demo_pairs else {}),
+                **self._new_label_agreement, **self.reward_quality()}
 
     # ---- policy --------------------------------------------------------------------------
     def pretrain_bc(self, progress=None) -> list[float]:
@@ -419,7 +459,8 @@ class TrendLearner:
             "sac": self.sac.state_dict(), "ensemble": self.ensemble.state_dict(),
             "reward_trainer": self.reward_trainer.state_dict(), "replay": self.replay.state_dict(),
             "pool": self.pool.state_dict(), "prefs": self.prefs.state_dict(),
-            "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+            "rng": self.rng.bit_generator.state, "demo_rng": self.demo_rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
             "counters": {k: getattr(self, k) for k in (
                 "env_steps", "reward_rounds", "feedback_used", "queries_asked", "next_query_id",
                 "next_round_at", "policy_version", "learning_from", "update_credit", "labels_trained")},
@@ -435,6 +476,8 @@ class TrendLearner:
         self.pool.load_state_dict(s["pool"])
         self.prefs.load_state_dict(s["prefs"])
         self.rng.bit_generator.state = s["rng"]
+        if "demo_rng" in s:  # older checkpoints: no demo pairs were drawn
+            self.demo_rng.bit_generator.state = s["demo_rng"]
         torch.set_rng_state(s["torch_rng"])
         for k, v in s["counters"].items():
             setattr(self, k, v)

@@ -29,36 +29,51 @@ from trend_core.selection import make_selector
 
 
 class PreferenceDataset:
-    """Growing store of labelled pairs: segments (obs, act), label y, and (if known) the truth."""
+    """Growing store of labelled pairs: segments (obs, act), label y, and (if known) the truth.
+    Pairs made from the demonstrations (reward.demo_pairs) are marked ``demo``: ``labels`` counts
+    only the others, the ones a labeller answered."""
 
     def __init__(self, obs_dim: int, act_dim: int, seg_len: int, capacity: int = 100_000):
         self.obs = np.zeros((capacity, 2, seg_len, obs_dim), np.float32)
         self.act = np.zeros((capacity, 2, seg_len, act_dim), np.float32)
         self.y = np.zeros(capacity, np.float32)
         self.y_true = np.full(capacity, np.nan, np.float32)  # NaN when the truth is unknown
+        self.demo = np.zeros(capacity, bool)
         self.n = 0
+        self.n_demo = 0
 
     def __len__(self) -> int:
         return self.n
 
-    def add(self, obs: np.ndarray, act: np.ndarray, y: np.ndarray, y_true: np.ndarray | None = None) -> None:
+    @property
+    def capacity(self) -> int:
+        return len(self.y)
+
+    @property
+    def labels(self) -> int:
+        """Pairs a labeller answered (the demo pairs left out)."""
+        return self.n - self.n_demo
+
+    def add(self, obs: np.ndarray, act: np.ndarray, y: np.ndarray, y_true: np.ndarray | None = None,
+            demo: bool | np.ndarray = False) -> None:
         m = len(y)
         if self.n + m > len(self.y):
             raise OverflowError(f"preference dataset full ({len(self.y)} pairs)")
         sl = slice(self.n, self.n + m)
-        self.obs[sl], self.act[sl], self.y[sl] = obs, act, y
+        self.obs[sl], self.act[sl], self.y[sl], self.demo[sl] = obs, act, y, demo
         if y_true is not None:
             self.y_true[sl] = y_true
         self.n += m
+        self.n_demo += int(self.demo[sl].sum())
 
     def state_dict(self) -> dict:
         n = self.n
         return {"obs": self.obs[:n].copy(), "act": self.act[:n].copy(), "y": self.y[:n].copy(),
-                "y_true": self.y_true[:n].copy()}
+                "y_true": self.y_true[:n].copy(), "demo": self.demo[:n].copy()}
 
     def load_state_dict(self, s: dict) -> None:
-        self.n = 0
-        self.add(s["obs"], s["act"], s["y"], s["y_true"])
+        self.n = self.n_demo = 0
+        self.add(s["obs"], s["act"], s["y"], s["y_true"], s.get("demo", False))  # older: no demo pairs
 
 
 class LabelPrefix:
@@ -67,6 +82,7 @@ class LabelPrefix:
 
     def __init__(self, data: PreferenceDataset):
         self.obs, self.act, self.y, self.y_true, self.n = data.obs, data.act, data.y, data.y_true, data.n
+        self.demo, self.labels = data.demo, data.labels
 
     def __len__(self) -> int:
         return self.n
@@ -263,8 +279,21 @@ class RewardTrainer:
                             probs[i] = prob_second_preferred(
                                 segment_returns(self.ensemble.members[i], obs[k], act[k]).float())
                 losses = binary_preference_loss(probs, y)
-                sel = self.selector.select(losses, probs, y, epoch, idx_t[k] % k_models)
-                mask, target = sel.mask[k], sel.target[k]
+                trusted = data.demo[idx[k]]
+                if not trusted.any():
+                    sel = self.selector.select(losses, probs, y, epoch, idx_t[k] % k_models)
+                    mask, target = sel.mask[k], sel.target[k]
+                else:
+                    # Demo pairs (reward.demo_pairs) are trusted: always trained on, towards their own
+                    # label, and outside the selector, whose keep-rate and statistics see only the
+                    # labeller's pairs.
+                    judged = torch.as_tensor(~trusted, device=dev)
+                    mask = torch.as_tensor(trusted, device=dev)
+                    target = y.clone()
+                    if not trusted.all():
+                        sel = self.selector.select(losses[:, judged], probs[:, judged], y[judged], epoch,
+                                                   (idx_t[k] % k_models)[judged])
+                        mask[judged], target[judged] = sel.mask[k], sel.target[k]
                 loss_k = (preference_loss(own, target) * mask).sum() / mask.sum().clamp(min=1)
                 total_loss = total_loss + loss_k
 

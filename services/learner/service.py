@@ -173,7 +173,7 @@ class LearnerService:
     def checkpoint(self) -> Path:
         self.last_ckpt = time.time()
         path = self.run.save_checkpoint(self.state_dict(), self.learner.env_steps, self.cfg.train.checkpoint_keep)
-        self.run.log("checkpoint", env_steps=self.learner.env_steps, path=str(path), labels=len(self.learner.prefs),
+        self.run.log("checkpoint", env_steps=self.learner.env_steps, path=str(path), labels=self.learner.prefs.labels,
                      policy_version=self.learner.policy_version)
         return path
 
@@ -194,7 +194,7 @@ class LearnerService:
         self.recovery.start(self.label_seq)
         if self.learner.pending:  # a round was open at the checkpoint: give its labels time to come
             self.waiter.open(time.time(), self.learner.env_steps, len(self.learner.pending))
-        self.run.log("resume", env_steps=self.learner.env_steps, checkpoint=str(path), labels=len(self.learner.prefs))
+        self.run.log("resume", env_steps=self.learner.env_steps, checkpoint=str(path), labels=self.learner.prefs.labels)
         return True
 
     # ---- stored labels: recovery and evicted segments ------------------------------------
@@ -225,7 +225,7 @@ class LearnerService:
             if self.recovery.on_page(page):
                 self.label_seq = max(self.label_seq, self.live_seq)
                 self.run.log("recovered", env_steps=self.learner.env_steps, recovered_labels=self.recovery.recovered,
-                             labels=len(self.learner.prefs), label_seq=self.label_seq,
+                             labels=self.learner.prefs.labels, label_seq=self.label_seq,
                              wait_s=time.time() - self.recovery.started, attempts=self.recovery.attempts)
 
     def _ask_evicted(self, since: int) -> None:
@@ -339,7 +339,7 @@ class LearnerService:
             self.episode_success[a] = self.episode_success.get(a, False) or bool(seg.successes.any())
             if m.episode_end:
                 self.run.log("train", env_steps=self.learner.env_steps, actor=a, episode=int(m.episode),
-                             updates=self.learner.sac.updates, labels=len(self.learner.prefs),
+                             updates=self.learner.sac.updates, labels=self.learner.prefs.labels,
                              episode_return=self.episode_returns.pop(a),
                              episode_success=float(self.episode_success.pop(a)),
                              **as_floats(self.last_info))
@@ -473,7 +473,7 @@ class LearnerService:
             return
         abandoned = lrn.abandon_pending() if w.mode == "sync" else 0
         self.abandoned += abandoned
-        if len(lrn.prefs) == 0:
+        if lrn.prefs.labels == 0:
             # Nothing to learn from yet, and nothing can be updated without a reward model: ask
             # again soon (actors are held at the seed steps meanwhile) rather than after query.interval_steps.
             lrn.retry_round()
@@ -528,7 +528,7 @@ class LearnerService:
         self.status = {
             "env_steps": lrn.env_steps, "updates": lrn.sac.updates, "updates_per_s": round(ups, 1),
             "update_time_frac": None if frac is None else round(frac, 3),
-            "labels": len(lrn.prefs), "reward_rounds": lrn.reward_rounds, "policy_version": lrn.policy_version,
+            "labels": lrn.prefs.labels, "reward_rounds": lrn.reward_rounds, "policy_version": lrn.policy_version,
             "success_rate": self.last_eval.get("success_rate"),
             "actors": sorted(self.live_actors), "received": dict(self.received), "dropped": self.drops.snapshot(),
             "segment_versions": {a: list(v) for a, v in self.seg_versions.items()},
