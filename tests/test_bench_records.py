@@ -140,11 +140,11 @@ def test_a_variant_protocols_committed_runs_ran_with_its_settings(protocol):
     cpu-anchor-r4 runs with --set sac.reward_pessimism=1.0 or --set bc.frozen_prior_weight=0.02
     (some from screens, some under the variant's own name); either way they are that variant's runs
     (a re-run with --protocol <variant> reads them back instead of training again), and not
-    cpu-anchor-r4's."""
-    folders = sorted((RUNS / f"learn_{protocol}").glob("trend_*"))
-    assert len(folders) >= 3
-    for folder in folders:
-        seed = int(folder.name.rsplit("_s", 1)[1])
+    cpu-anchor-r4's. The frozen pull's oracle runs (the pull acts on the oracle's BC prior too) are
+    checked the same way."""
+    assert len(list((RUNS / f"learn_{protocol}").glob("trend_*"))) >= 3
+    for folder in sorted((RUNS / f"learn_{protocol}").glob("*_button-press-v3_*")):
+        method, seed = folder.name.split("_")[0], int(folder.name.rsplit("_s", 1)[1])
         recorded = learn.recorded_config(json.loads((folder / "bench_run.json").read_text()))
-        assert recorded == _want(_protocol_sets(protocol, "trend", seed))
-        assert recorded != _want(_protocol_sets("cpu-anchor-r4", "trend", seed))
+        assert recorded == _want(_protocol_sets(protocol, method, seed))
+        assert recorded != _want(_protocol_sets("cpu-anchor-r4", method, seed))
