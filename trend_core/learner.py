@@ -74,7 +74,6 @@ class TrendLearner:
         if rc.demo_pairs and self.demos is None:
             raise ValueError("reward.demo_pairs > 0 needs demonstrations, and this learner has none")
         self.demo_rng = np.random.default_rng([seed, 1_2018])  # its own: the pairs never move other draws
-        self._round_labels = 0  # labels (demo pairs left out) in the last round opened
         self._round_demo: dict[str, float] = {}
         self.expert: ReplayBuffer | None = None
         if self.demos is not None:
@@ -248,7 +247,6 @@ class TrendLearner:
         self._new_label_agreement = self.new_label_agreement(self.labels_trained, len(self.prefs))
         self._round_demo = self.add_demo_pairs(self.cfg.reward.demo_pairs)
         data = LabelPrefix(self.prefs)
-        self._round_labels = data.labels
         self.labels_trained = len(data)
         fresh = self.reward_trainer.start_round(len(data))
         return lambda: self.reward_trainer.run_round(data, fresh)
@@ -344,7 +342,7 @@ class TrendLearner:
                 "reward_acc": stats.train_acc, "reward_loss": stats.loss,
                 "selected_frac": stats.selected_frac, "clean_ratio": stats.clean_ratio,
                 "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
-                "labels_total": self._round_labels, **self._round_demo,
+                "labels_total": stats.labels, **self._round_demo,
                 **({"demo_pairs_total": self.prefs.n_demo} if self.cfg.reward.demo_pairs else {}),
                 **self._new_label_agreement, **self.reward_quality()}
 

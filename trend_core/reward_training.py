@@ -90,7 +90,7 @@ class LabelPrefix:
 
 @dataclass
 class RoundStats:
-    labels: int = 0  # pairs the round trained on
+    labels: int = 0  # the labeller's pairs the round trained on (demo pairs left out)
     epochs: int = 0  # all passes, recent_epochs included
     recent_epochs: int = 0  # passes over only the newest labels (reward.recent_labels)
     train_acc: float = 0.0  # ensemble accuracy against the given labels, last epoch
@@ -153,7 +153,7 @@ class RewardTrainer:
         nothing from torch's global RNG: it may run on a thread of its own."""
         epochs = self.round_epochs(len(data), fresh) if epochs is None else epochs
         early = self.cfg.early_stop_acc if early_stop_acc is None else early_stop_acc
-        stats = RoundStats(labels=len(data))
+        stats = RoundStats(labels=data.labels)
         # reward.recent_labels/epochs: carried models first revisit the newest labels (those from
         # where the policy has just been), then the round's passes over all of them consolidate.
         recent = min(self.cfg.recent_labels, len(data))
