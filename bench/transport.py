@@ -9,6 +9,8 @@ subscriber; both runs use BLOCK congestion control so nothing is dropped.
 Beside the ratio: encoding and decoding a segment timed alone in this process (no Zenoh), and the
 ratio the subscriber could reach if decoding were the only work it added to raw's per-message
 time (its one Python thread does both): the part of the gap that the decode's own cost explains.
+Like the learner, the subscriber takes what has arrived off its queue (up to 200) and checks it as
+one batch (``decode_segments``), so the batches grow exactly when decoding falls behind.
 
     python bench/transport.py --quick
 """
@@ -41,8 +43,7 @@ def subscriber(endpoint: str, n: int, decode: bool, ready, result) -> None:
 
     import zenoh
 
-    from services.bus import trend_pb2 as pb
-    from services.bus.codec import decode_segment, parse
+    from services.bus.codec import DECODE_BATCH, BadMessage, decode_segments
     from services.bus.session import zenoh_config
     from services.config import BusConfig
     q: queue.Queue = queue.Queue()
@@ -51,14 +52,21 @@ def subscriber(endpoint: str, n: int, decode: bool, ready, result) -> None:
         ready.set()
         got, t0 = 0, None
         while got < n:
-            payload = q.get()
-            if t0 is None:
+            batch = [q.get()]  # as the learner drains its inbox: what has arrived, up to 200 at a time
+            if t0 is None:  # the clock starts at the first arrival
                 t0 = time.perf_counter()
-            if decode:
-                # exactly what the learner does with a segment (physics forwarded, not decoded)
-                decode_segment(parse(pb.Segment, payload), "bench", 39, 4, 50, physics=False)
-            got += 1
-        result.put((n - 1) / (time.perf_counter() - t0))
+            else:
+                while len(batch) < 200:
+                    try:
+                        batch.append(q.get_nowait())
+                    except queue.Empty:
+                        break
+            if decode:  # exactly what the learner does with them (physics checked and forwarded, not decoded)
+                for c in range(0, len(batch), DECODE_BATCH):
+                    for _m, seg in decode_segments(batch[c:c + DECODE_BATCH], "bench", 39, 4, 50):
+                        assert not isinstance(seg, BadMessage), seg
+            got += len(batch)
+        result.put((got - 1) / (time.perf_counter() - t0))
         sub.undeclare()
 
 
@@ -79,28 +87,43 @@ def publisher(endpoint: str, n: int, encode: bool) -> None:
         time.sleep(0.5)
 
 
-def codec_costs(reps: int = 3000) -> tuple[int, float, float]:
-    """The encoded segment's size in bytes, the seconds to encode it, and to parse and validate it
-    as the subscriber does (each the median of five timed batches after a warm-up)."""
+def codec_costs(reps: int = 3000) -> tuple[int, float, float, float]:
+    """The encoded segment's size in bytes, the seconds to encode it, and to parse and validate it one
+    at a time (``decode_segment``) and ``DECODE_BATCH`` at a time (``decode_segments``, what the
+    learner and the subscriber above run), each over the same 200 distinct payloads (as they arrive:
+    not one message decoded again and again from cache), the median of five timed passes after a
+    warm-up."""
     from services.bus import trend_pb2 as pb
-    from services.bus.codec import decode_segment, encode_segment, parse
+    from services.bus.codec import DECODE_BATCH, decode_segment, decode_segments, encode_segment, parse
 
-    seg = make_segment(np.random.default_rng(0))
-    raw = encode_segment(seg, "bench", "hammer-v3").SerializeToString()
-    enc = lambda: encode_segment(seg, "bench", "hammer-v3", seq=1).SerializeToString()  # noqa: E731
-    dec = lambda: decode_segment(parse(pb.Segment, raw), "bench", 39, 4, 50, physics=False)  # noqa: E731
+    rng = np.random.default_rng(0)
+    seg = make_segment(rng)
+    raws = [encode_segment(make_segment(rng), "bench", "hammer-v3", seq=i).SerializeToString() for i in range(200)]
+
+    def enc() -> None:
+        for i in range(len(raws)):
+            encode_segment(seg, "bench", "hammer-v3", seq=i).SerializeToString()
+
+    def dec() -> None:
+        for raw in raws:
+            decode_segment(parse(pb.Segment, raw), "bench", 39, 4, 50, physics=False)
+
+    def dec_batch() -> None:
+        for c in range(0, len(raws), DECODE_BATCH):
+            decode_segments(raws[c:c + DECODE_BATCH], "bench", 39, 4, 50)
+
     out = []
-    for f in (enc, dec):
-        for _ in range(200):
-            f()
-        batches = []
+    passes = max(1, reps // len(raws))
+    for f in (enc, dec, dec_batch):
+        f()
+        timed = []
         for _ in range(5):
             t = time.perf_counter()
-            for _ in range(reps // 5):
+            for _ in range(passes):
                 f()
-            batches.append((time.perf_counter() - t) / (reps // 5))
-        out.append(float(np.median(batches)))
-    return len(raw), out[0], out[1]
+            timed.append((time.perf_counter() - t) / (passes * len(raws)))
+        out.append(float(np.median(timed)))
+    return len(raws[0]), out[0], out[1], out[2]
 
 
 def run(n: int, ours: bool, port: int) -> float:
@@ -138,14 +161,14 @@ def main() -> None:
         raw.append(run(n, False, port()))
         ours.append(run(n, True, port()))
     r, o = float(np.median(raw)), float(np.median(ours))
-    size, enc, dec = codec_costs(1000 if args.quick else 5000)
-    decode_bound = (1 / r) / (1 / r + dec)
+    size, enc, dec, dec_batch = codec_costs(1000 if args.quick else 5000)
+    decode_bound = (1 / r) / (1 / r + dec_batch)
     print(f"segment {size} bytes: raw zenoh {r:.0f} msg/s, our bus (encode + validate) {o:.0f} msg/s "
-          f"(ratio {o / r:.2f}); alone: encode {enc * 1e6:.1f} us, parse + validate {dec * 1e6:.1f} us, "
-          f"so decoding alone would allow {decode_bound:.2f} of raw")
+          f"(ratio {o / r:.2f}); alone: encode {enc * 1e6:.1f} us, parse + validate {dec * 1e6:.1f} us "
+          f"({dec_batch * 1e6:.1f} us in batches of 16), so decoding alone would allow {decode_bound:.2f} of raw")
     emit({"bench": "transport", "segment_bytes": size, "raw_msgs_per_s": r, "bus_msgs_per_s": o, "ratio": o / r,
           "ratios": [b / a for a, b in zip(raw, ours, strict=True)], "encode_us": enc * 1e6, "decode_us": dec * 1e6,
-          "decode_bound_ratio": decode_bound, "segments": n, "repeats": reps})
+          "decode_batch_us": dec_batch * 1e6, "decode_bound_ratio": decode_bound, "segments": n, "repeats": reps})
 
 
 if __name__ == "__main__":

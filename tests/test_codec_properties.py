@@ -18,6 +18,7 @@ from services.bus.codec import (
     BadMessage,
     decode_array,
     decode_segment,
+    decode_segments,
     encode_array,
     encode_segment,
     label_to_y,
@@ -34,10 +35,10 @@ small_shapes = hnp.array_shapes(min_dims=0, max_dims=3, min_side=0, max_side=5)
 @st.composite
 def arrays(draw) -> np.ndarray:
     dtype = np.dtype(draw(st.sampled_from(sorted(ALLOWED_DTYPES) + [">f4", ">f8", ">i4", ">i8"])))
-    # Bounded: the decoder's finiteness check is one float64 sum, which (by design) also refuses float64
-    # arrays whose sum overflows.
-    big = 1e300 if dtype.itemsize == 8 else 2.0**127
-    elements = st.floats(-big, big, width=8 * dtype.itemsize) if dtype.kind == "f" else None
+    # Any finite value, the largest included: their squares overflow the decoder's one-dot-product
+    # finiteness check, which must then check value by value and still let them through.
+    elements = (st.floats(width=8 * dtype.itemsize, allow_nan=False, allow_infinity=False)
+                if dtype.kind == "f" else None)
     return draw(hnp.arrays(dtype, draw(small_shapes), elements=elements))
 
 
@@ -149,6 +150,78 @@ def test_damaged_segment_bytes_decode_or_raise_bad_message(payload):
         return
     assert seg.obs.shape == (seg.length + 1, 3) and np.isfinite(seg.obs).all()
     assert np.abs(seg.actions).max(initial=0) <= 1 + 1e-6
+
+
+def _same(a, b) -> bool:
+    """Two decode results (Segment or BadMessage) are the same result."""
+    if isinstance(a, BadMessage) or isinstance(b, BadMessage):
+        return type(a) is type(b) and (a.reason, str(a)) == (b.reason, str(b))
+    arrays = ("obs", "actions", "rewards", "successes", "terminals")
+    return (all(getattr(a, k).dtype == getattr(b, k).dtype and np.array_equal(getattr(a, k), getattr(b, k))
+                and getattr(b, k).flags.writeable for k in arrays)
+            and (a.actor, a.episode, a.t0, a.policy_version) == (b.actor, b.episode, b.t0, b.policy_version)
+            and (a.physics is None) == (b.physics is None)
+            and (a.physics is None or a.physics.payload.SerializeToString() == b.physics.payload.SerializeToString()))
+
+
+@st.composite
+def segment_batches(draw) -> tuple[list[bytes], int | None, int | None]:
+    """A learner's drain: well-formed segments (several of one layout), some damaged, some carrying
+    one NaN or an action out of range, in any order, and the dims the receiver expects (or None)."""
+    first = draw(segments())
+    pool = [first] + draw(st.lists(segments(), max_size=3))
+    out = []
+    for _ in range(draw(st.integers(1, 12))):
+        seg = draw(st.sampled_from(pool))
+        payload = encode_segment(seg, RUN, TASK, seq=len(out)).SerializeToString()
+        kind = draw(st.sampled_from(["good", "good", "good", "mangled", "nan", "action"]))
+        if kind == "mangled":
+            payload = draw(mangled(payload))
+        elif kind != "good":
+            m = parse(pb.Segment, payload)
+            a = np.frombuffer(m.steps.f32, np.float32).copy()
+            n_obs = (seg.length + 1) * seg.obs.shape[1]
+            at = draw(st.integers(0, a.size - 1)) if kind == "nan" else n_obs + draw(
+                st.integers(0, seg.actions.size - 1))
+            a[at] = math.nan if kind == "nan" else 1.5
+            m.steps.f32 = a.tobytes()
+            payload = m.SerializeToString()
+        out.append(payload)
+    dims = draw(st.sampled_from([(None, None), (first.obs.shape[1], first.actions.shape[1])]))
+    return out, *dims
+
+
+@SETTINGS
+@given(segment_batches())
+def test_a_batch_decodes_exactly_as_its_segments_do_one_by_one(batch):
+    payloads, obs_dim, act_dim = batch
+    got = decode_segments(payloads, RUN, obs_dim, act_dim, task=TASK)
+    assert len(got) == len(payloads)
+    for payload, (m, result) in zip(payloads, got, strict=True):
+        try:
+            want = decode_segment(parse(pb.Segment, payload), RUN, obs_dim, act_dim, task=TASK, physics=False)
+        except BadMessage as e:
+            want = e
+        assert _same(want, result)
+        if not isinstance(result, BadMessage):
+            assert m is not None and m.SerializeToString() == parse(pb.Segment, payload).SerializeToString()
+
+
+def test_a_batch_with_one_bad_segment_still_delivers_the_others():
+    rng = np.random.default_rng(0)
+    segs = [Segment(rng.standard_normal((5, 3)).astype(np.float32), rng.uniform(-1, 1, (4, 2)).astype(np.float32),
+                    np.ones(4, np.float32), np.zeros(4, bool), np.zeros(4, bool), actor=f"a{i}") for i in range(4)]
+    payloads = [encode_segment(s, RUN, TASK).SerializeToString() for s in segs]
+    m = parse(pb.Segment, payloads[2])
+    a = np.frombuffer(m.steps.f32, np.float32).copy()
+    a[0] = math.inf
+    m.steps.f32 = a.tobytes()
+    payloads[2] = m.SerializeToString()
+    got = decode_segments(payloads, RUN, 3, 2, 4, TASK)
+    assert [type(r).__name__ for _m, r in got] == ["Segment", "Segment", "BadMessage", "Segment"]
+    assert got[2][1].reason == "non_finite"
+    for k in (0, 1, 3):
+        assert np.array_equal(got[k][1].obs, segs[k].obs) and got[k][1].actor == f"a{k}"
 
 
 _LABEL = pb.PreferenceLabel(run=RUN, query_id=5, choice=pb.PreferenceLabel.SECOND, source="scripted",

@@ -50,7 +50,7 @@ def test_segments_behind_a_due_round_in_one_batch_are_all_kept(tmp_path):
             pub.put(encode_segment(seg, cfg.run, cfg.env.task, seq=i).SerializeToString())
         wait_for(lambda: svc.seg_inbox.q.qsize() == N, 30, "all segments in the learner's inbox")
         passes = 0
-        while svc.seg_inbox.q.qsize() or svc.seg_backlog:
+        while svc.seg_inbox.q.qsize() or svc.seg_backlog or svc.seg_ready:
             svc._drain_segments()  # stops at the due round each pass, as the serving loop's does
             passes += 1
             assert passes <= N

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,9 +106,8 @@ def decode_array(msg: pb.Array, name: str, dtype: str | None = None, shape: tupl
             arr = arr.copy()  # writable, independent of the message
     except ValueError:  # a zero-size array whose other sides multiply past what numpy can index
         raise BadMessage("too_large", f"{name}: shape {shp}") from None
-    # One reduction: a NaN or inf anywhere (or a sum overflowing float range) makes the sum non-finite.
-    if finite and dt.kind == "f" and arr.size and not math.isfinite(arr.sum(dtype=np.float64)):
-        raise BadMessage("non_finite", name)
+    if finite and dt.kind == "f":
+        _finite(arr.reshape(-1), name)
     return arr
 
 
@@ -194,9 +194,15 @@ def _sized(data: bytes, n_values: int, dtype: np.dtype, name: str) -> np.ndarray
     return np.frombuffer(data, dtype)
 
 
+def _all_finite(block: np.ndarray) -> bool:
+    """Whether every value of the 1-d float ``block`` is finite: its largest and smallest values are
+    (maximum and minimum propagate NaN). Two of numpy's own reductions: no temporary array, no
+    overflow on huge finite values, and no BLAS call, whose threads stall a loaded machine."""
+    return bool(block.size == 0 or (math.isfinite(_max(block)) and math.isfinite(_min(block))))
+
+
 def _finite(block: np.ndarray, name: str) -> None:
-    # One reduction: a NaN or inf anywhere (or a sum overflowing float64) makes the sum non-finite.
-    if block.size and not math.isfinite(np.add.reduce(block, dtype=np.float64)):
+    if not _all_finite(block):
         raise BadMessage("non_finite", name)
 
 
@@ -220,8 +226,6 @@ def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim:
     else:
         raise BadMessage("missing_field", "steps")
     h = len(acts)
-    if acts.size and np.abs(acts).max() > 1.0 + 1e-6:  # finite already: one reduction for both bounds
-        raise BadMessage("out_of_range", "actions outside [-1, 1]")
     phys = None
     if m.HasField("physics"):
         # Checked here either way, so a segment whose physics the labeller could not render is
@@ -235,6 +239,106 @@ def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim:
                    episode=int(m.episode), t0=int(m.t0), policy_version=int(m.policy_version), physics=phys)
 
 
+DECODE_BATCH = 16  # segments a caller hands decode_segments at a time: few enough to stay in cache
+
+
+def decode_segments(payloads: Sequence[bytes], run: str, obs_dim: int | None = None, act_dim: int | None = None,
+                    seg_len: int | None = None, task: str | None = None,
+                    ) -> list[tuple[pb.Segment | None, Segment | BadMessage]]:
+    """Parse and check many serialised segments at once, as the learner does with what it drains:
+    for each payload its message (None if unparseable) and exactly what ``decode_segment(...,
+    physics=False)`` gives for it, the Segment or the BadMessage it raises.
+
+    Checked one at a time, a segment costs a dozen numpy calls; here the float checks run once over
+    every segment of the same layout (one dot product per float block, one |action| reduction) and
+    the arrays are views of one copy. Size and flag checks stay per segment (they are byte lengths).
+    A segment that fails them, or a layout group whose batch check fails, is decoded on its own,
+    so that each bad segment is named as ``decode_segment`` names it and the good ones still pass.
+    Callers hand it ``DECODE_BATCH`` payloads at a time: measured on the transport benchmark's
+    segments, 16 at a time cost half as much per segment as one at a time, and 200 at once cost more
+    than 16 (the messages and arrays of the whole batch fall out of cache)."""
+    out: list = [None] * len(payloads)
+    for c in range(0, len(payloads), DECODE_BATCH):
+        groups: dict[tuple[int, int, int], list] = {}
+        for i in range(c, min(c + DECODE_BATCH, len(payloads))):
+            try:
+                m = parse(pb.Segment, payloads[i])
+            except BadMessage as e:
+                out[i] = (None, e)
+                continue
+            cheap = _cheap_checks(m, run, obs_dim, act_dim, seg_len, task)
+            if cheap is None:
+                out[i] = (m, _one(m, run, obs_dim, act_dim, seg_len, task))
+            else:
+                groups.setdefault(cheap[0], []).append((i, m, *cheap[1:]))
+        for (h, od, ad), members in groups.items():
+            _decode_chunk(members, h, od, ad, out, run, obs_dim, act_dim, seg_len, task)
+    return out
+
+
+
+def _decode_chunk(members: list, h: int, od: int, ad: int, out: list, run: str, obs_dim: int | None,
+                  act_dim: int | None, seg_len: int | None, task: str | None) -> None:
+    """Check segments of one layout that passed ``_cheap_checks`` together and write their results
+    into ``out``."""
+    n_obs, n_act = (h + 1) * od, h * ad
+    # Joined into a bytearray: the one copy, writable and independent of the messages.
+    f = np.frombuffer(bytearray().join(x[2] for x in members), _F4)
+    phys = [x[4] for x in members if x[4] is not None]
+    f64 = np.frombuffer(b"".join(phys), _F8) if phys else None
+    ok = _all_finite(f) and (f64 is None or _all_finite(f64))
+    f = f.reshape(len(members), -1)
+    if ok and n_act:
+        ok = _max(np.abs(f[:, n_obs:n_obs + n_act]), axis=None) <= 1.0 + 1e-6
+    if not ok:  # some segment here is bad: find it, and keep the others
+        for i, m, *_ in members:
+            out[i] = (m, _one(m, run, obs_dim, act_dim, seg_len, task))
+        return
+    flags = np.frombuffer(bytearray().join(x[3] for x in members), bool).reshape(len(members), 2 * h)
+    obs, acts = f[:, :n_obs].reshape(-1, h + 1, od), f[:, n_obs:n_obs + n_act].reshape(-1, h, ad)
+    rewards = f[:, n_obs + n_act:]
+    for k, (i, m, _f, _fl, p) in enumerate(members):
+        out[i] = (m, Segment(obs=obs[k], actions=acts[k], rewards=rewards[k], successes=flags[k, :h],
+                             terminals=flags[k, h:], actor=m.actor, episode=int(m.episode), t0=int(m.t0),
+                             policy_version=int(m.policy_version),
+                             physics=None if p is None else RawPhysics(m.physics)))
+
+
+def _one(m: pb.Segment, run: str, obs_dim, act_dim, seg_len, task) -> Segment | BadMessage:
+    try:
+        return decode_segment(m, run, obs_dim, act_dim, seg_len, task, physics=False)
+    except BadMessage as e:
+        return e
+
+
+def _cheap_checks(m: pb.Segment, run: str, obs_dim, act_dim, seg_len, task):
+    """For a packed segment that passes every check of ``decode_segment`` except the float ones:
+    its layout (h, obs_dim, act_dim), float bytes, flag bytes and physics float bytes (None if it
+    has no physics). None for anything else, which then goes the one-at-a-time way."""
+    if m.run != run or (task is not None and m.task != task) or not m.actor or not m.HasField("steps"):
+        return None
+    st = m.steps
+    h, od, ad = st.length, st.obs_dim, st.act_dim
+    if (h == 0 or (seg_len is not None and h != seg_len) or (obs_dim is not None and od != obs_dim)
+            or (act_dim is not None and ad != act_dim)):
+        return None
+    f32, flags = st.f32, st.flags
+    n = 4 * ((h + 1) * od + h * ad + h)
+    if n > MAX_ARRAY_BYTES or len(f32) != n or len(flags) != 2 * h or flags.translate(None, b"\x00\x01"):
+        return None
+    f64 = None
+    if m.HasField("physics"):
+        p = m.physics
+        nq, nv, nm = p.nq, p.nv, p.nmocap
+        if nq == 0 or nv == 0:  # also every earlier sender's one-Array-per-field physics
+            return None
+        f64 = p.f64
+        n = 8 * ((h + 1) * (nq + nv + 7 * nm) + 3 * (p.nbody + p.nsite))
+        if n > MAX_ARRAY_BYTES or len(f64) != n:
+            return None
+    return (h, od, ad), f32, flags, f64
+
+
 def _decode_steps(st: pb.Steps, obs_dim: int | None, act_dim: int | None, seg_len: int | None):
     h, od, ad = st.length, st.obs_dim, st.act_dim
     if h == 0:
@@ -245,13 +349,21 @@ def _decode_steps(st: pb.Steps, obs_dim: int | None, act_dim: int | None, seg_le
     n_obs, n_act = (h + 1) * od, h * ad
     f = _sized(st.f32, n_obs + n_act + h, _F4, "steps.f32")
     _finite(f, "steps.f32")
-    flags = _sized(st.flags, 2 * h, _U1, "steps.flags")
-    if flags.max() > 1:
+    raw_flags = st.flags
+    if len(raw_flags) != 2 * h:
+        raise BadMessage("bad_size", f"steps.flags: {len(raw_flags)} bytes for {2 * h} values of |u1")
+    if raw_flags.translate(None, b"\x00\x01"):  # any byte that is not 0 or 1 survives the deletion
         raise BadMessage("bad_value", "steps.flags: not 0 or 1")
-    flags = flags.view(bool)
-    f = f.copy()  # writable, independent of the message; the views below share this one copy
+    # finite already, so one reduction of |a| checks both bounds
+    if n_act and _max(np.abs(f[n_obs:n_obs + n_act])) > 1.0 + 1e-6:
+        raise BadMessage("out_of_range", "actions outside [-1, 1]")
+    # writable and independent of the message; the fields below are views of these two copies
+    f, flags = f.copy(), np.frombuffer(raw_flags, bool).copy()
     return (f[:n_obs].reshape(h + 1, od), f[n_obs:n_obs + n_act].reshape(h, ad), f[n_obs + n_act:],
-            flags[:h].copy(), flags[h:].copy())
+            flags[:h], flags[h:])
+
+
+_max, _min = np.maximum.reduce, np.minimum.reduce  # the ufuncs' reduce, without ndarray.max's wrapper
 
 
 def true_return(m: pb.Segment) -> float:
@@ -275,6 +387,8 @@ def _decode_step_arrays(m: pb.Segment, obs_dim: int | None, act_dim: int | None,
     rewards = decode_array(m.rewards, "rewards", "<f4", (h,))
     succ = decode_array(m.successes, "successes", "|b1", (h,))
     term = decode_array(m.terminals, "terminals", "|b1", (h,))
+    if acts.size and _max(np.abs(acts), axis=None) > 1.0 + 1e-6:
+        raise BadMessage("out_of_range", "actions outside [-1, 1]")
     return obs, acts, rewards, succ, term
 
 

@@ -23,11 +23,13 @@ from pathlib import Path
 
 from services.bus import trend_pb2 as pb
 from services.bus.codec import (
+    DECODE_BATCH,
     NO_PREFERENCE,
     BadMessage,
     DropCounter,
     check_count,
     decode_segment,
+    decode_segments,
     encode_segment,
     label_to_y,
     parse,
@@ -45,6 +47,7 @@ from trend_core.evaluation import evaluate, scheduled_eval_env, summary
 from trend_core.learner import TrendLearner, resolve_device
 from trend_core.runfolder import RunFolder, write_json_atomic
 from trend_core.sac import as_floats
+from trend_core.segments import Segment
 
 
 class LearnerService:
@@ -104,6 +107,7 @@ class LearnerService:
         k = self.keys
         self.seg_inbox = Inbox(s, k.segments, self.drops, maxsize=20_000)
         self.seg_backlog: collections.deque[tuple[str, bytes]] = collections.deque()
+        self.seg_ready: collections.deque[tuple[pb.Segment | None, Segment | BadMessage]] = collections.deque()
         self.label_inbox = Inbox(s, k.label_stream, self.drops)
         self.eval_inbox = Inbox(s, k.evals, self.drops)
         self.events: queue.Queue = queue.Queue()
@@ -313,18 +317,18 @@ class LearnerService:
     def _drain_segments(self) -> None:
         # Taken off the inbox in batches; what a due round interrupts stays in the backlog for the
         # next pass (after the round opens), never dropped.
-        if not self.seg_backlog:
+        if not self.seg_backlog and not self.seg_ready:
             self.seg_backlog.extend(self.seg_inbox.drain(200))
-        while self.seg_backlog:
-            _key, payload = self.seg_backlog.popleft()
-            try:
-                m = parse(pb.Segment, payload)
-                seg = decode_segment(m, self.cfg.run, self.obs_dim, self.act_dim, task=self.cfg.env.task,
-                                     physics=False)
-                if seg.length > self.cfg.reward.segment_length:
-                    raise BadMessage("bad_shape", f"segment of {seg.length} steps")
-            except BadMessage as e:
-                self.drops.add(f"segment:{e.reason}")
+        while self.seg_ready or self.seg_backlog:
+            if not self.seg_ready:  # checked a few at a time (one float check each, not one per segment)
+                payloads = [self.seg_backlog.popleft()[1] for _ in range(min(DECODE_BATCH, len(self.seg_backlog)))]
+                self.seg_ready.extend(decode_segments(payloads, self.cfg.run, self.obs_dim, self.act_dim,
+                                                      task=self.cfg.env.task))
+            m, seg = self.seg_ready.popleft()
+            if not isinstance(seg, BadMessage) and seg.length > self.cfg.reward.segment_length:
+                seg = BadMessage("bad_shape", f"segment of {seg.length} steps")
+            if isinstance(seg, BadMessage):
+                self.drops.add(f"segment:{seg.reason}")
                 continue
             a = seg.actor
             self.last_seq[a] = int(m.seq)
