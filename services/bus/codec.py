@@ -116,11 +116,14 @@ def decode_array(msg: pb.Array, name: str, dtype: str | None = None, shape: tupl
 # terminals) and one float64 block of physics, each laid out by a few sizes: a receiver checks it
 # with one length check and one finiteness reduction per block, where one Array per field cost a
 # dozen Python-level checks per segment (the receiver's share of bench/transport.py).
-_F4, _F8, _U1 = np.dtype("<f4"), np.dtype("<f8"), np.dtype("u1")
+_F4, _F8, _U1, _BOOL = np.dtype("<f4"), np.dtype("<f8"), np.dtype("u1"), np.dtype(bool)
 
 
-def _block(a: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    return np.asarray(a).astype(dtype, copy=False).reshape(-1)
+def _raw(a, dtype: np.dtype) -> bytes:
+    """``a``'s values as ``dtype`` in C order: one ``tobytes`` when it already is such an array."""
+    if type(a) is np.ndarray and a.dtype == dtype:
+        return a.tobytes()  # C order whatever a's strides (a view into the recorder's rows included)
+    return np.asarray(a, dtype).tobytes()
 
 
 def encode_segment(seg: Segment, run: str, task: str, seq: int = 0, episode_end: bool = False,
@@ -131,8 +134,9 @@ def encode_segment(seg: Segment, run: str, task: str, seq: int = 0, episode_end:
     obs, acts = seg.obs, seg.actions
     st = m.steps
     st.length, st.obs_dim, st.act_dim = len(acts), obs.shape[-1], acts.shape[-1]
-    st.f32 = np.concatenate((_block(obs, _F4), _block(acts, _F4), _block(seg.rewards, _F4))).tobytes()
-    st.flags = np.concatenate((_block(seg.successes, _U1), _block(seg.terminals, _U1))).tobytes()
+    # one bytes join per block: the values of each field (bool as one byte 0/1) side by side
+    st.f32 = b"".join((_raw(obs, _F4), _raw(acts, _F4), _raw(seg.rewards, _F4)))
+    st.flags = _raw(seg.successes, _BOOL) + _raw(seg.terminals, _BOOL)
     if isinstance(seg.physics, RawPhysics):
         raw = seg.physics.payload
         if isinstance(raw, bytes):
@@ -148,7 +152,7 @@ def encode_physics(p: SegmentPhysics, out: pb.Physics) -> pb.Physics:
     qpos, qvel = np.asarray(p.qpos), np.asarray(p.qvel)
     out.nq, out.nv, out.nmocap = qpos.shape[-1], qvel.shape[-1], np.shape(p.mocap_pos)[-2]
     out.nbody, out.nsite = len(p.body_pos), len(p.site_pos)
-    out.f64 = np.concatenate([_block(getattr(p, f), _F8) for f in PHYSICS_FIELDS]).tobytes()
+    out.f64 = b"".join([_raw(getattr(p, f), _F8) for f in PHYSICS_FIELDS])
     return out
 
 
