@@ -198,18 +198,26 @@ def run_one(out: Path, config: str, method: str, task: str, eps: float, seed: in
         done = {"rc": rc, "args": args[3:], "wall_s": time.time() - t0 + earlier_parts_s(_metrics(run_dir)),
                 "command": " ".join(args[3:]), "config": want}
         record_path.write_text(json.dumps(done, indent=1))
-    if done["rc"] == 0 and final_episodes and done.get("final_episodes") != final_episodes:
-        done["final_reeval"] = final_reeval(run_dir, final_episodes)
-        done["final_episodes"] = final_episodes
-        record_path.write_text(json.dumps(done, indent=1))
-    if done["rc"] == 0 and checkpoint_curve and final_episodes and "reeval_curve" not in done:
-        done["reeval_curve"] = checkpoint_reevals(run_dir, final_episodes)
-        record_path.write_text(json.dumps(done, indent=1))
+    # A re-evaluation that failed (trend eval's error is in the log) is not recorded, so running the
+    # same command again retries it instead of reporting the run without its figure.
+    if done["rc"] == 0 and final_episodes and (done.get("final_episodes") != final_episodes
+                                               or done.get("final_reeval") is None):
+        reeval = final_reeval(run_dir, final_episodes)
+        if reeval is not None:
+            done["final_reeval"], done["final_episodes"] = reeval, final_episodes
+            record_path.write_text(json.dumps(done, indent=1))
+    if done["rc"] == 0 and checkpoint_curve and final_episodes and not done.get("reeval_curve"):
+        curve = checkpoint_reevals(run_dir, final_episodes)
+        if curve:
+            done["reeval_curve"] = curve
+            record_path.write_text(json.dumps(done, indent=1))
     averaged = (done.get("config") or {}).get("sac", {}).get("actor_avg_tau", 0) > 0
-    if done["rc"] == 0 and checkpoint_curve and final_episodes and averaged and "reeval_curve_online" not in done:
+    if done["rc"] == 0 and checkpoint_curve and final_episodes and averaged and not done.get("reeval_curve_online"):
         # The run evaluates its averaged actor; the online one's curve beside it says what averaging did.
-        done["reeval_curve_online"] = checkpoint_reevals(run_dir, final_episodes, online=True)
-        record_path.write_text(json.dumps(done, indent=1))
+        curve = checkpoint_reevals(run_dir, final_episodes, online=True)
+        if curve:
+            done["reeval_curve_online"] = curve
+            record_path.write_text(json.dumps(done, indent=1))
     return {"method": method, "task": task, "eps": eps, "seed": seed, "run_dir": str(run_dir), **done}
 
 

@@ -99,8 +99,29 @@ def test_a_resumed_learner_draws_the_demo_pairs_the_uninterrupted_one_draws():
 def test_demo_pairs_without_demonstrations_stop_the_config_naming_the_key():
     with pytest.raises(ConfigError, match="reward.demo_pairs"):
         _cfg(demo_pairs=5, enabled=False)
-    with pytest.raises(ValueError, match="reward.demo_pairs"):  # a learner handed no demos at all
-        TrendLearner(_cfg(demo_pairs=5), OBS, ACT, None)
+    lrn = TrendLearner(_cfg(demo_pairs=5), OBS, ACT, None)  # built to load a policy: no demos, no rounds
+    for seg in _episode(np.random.default_rng(0), 0):
+        lrn.add_segment(seg)
+    with pytest.raises(ValueError, match="reward.demo_pairs"):  # a round it is asked to train does stop
+        lrn.add_demo_pairs(5)
+
+
+def test_a_checkpoint_of_a_demo_pairs_run_loads_for_evaluation(tmp_path):
+    # trend eval (and bench/learn.py's re-evaluation) builds a learner without demos to load the
+    # policy: a demo_pairs run's checkpoints must load there, with the checkpoint's own policy.
+    from trend_core.evaluation import load_policy
+    from trend_core.runfolder import RunFolder
+
+    cfg = load_config(environ={}, overrides={"reward": {"demo_pairs": 5}, "sac": {"hidden": 16},
+                                             "train": {"device": "cpu"}})
+    lrn = TrendLearner(cfg, 39, 4, None)
+    path = tmp_path / "ckpt.pt"
+    torch.save({"config": cfg.model_dump(mode="json"), "learner": {"sac": lrn.sac.state_dict()}}, path)
+    _cfg2, loaded, _ck = load_policy(path)
+    assert loaded.cfg.reward.demo_pairs == 5
+    for a, b in zip(loaded.sac.actor.state_dict().values(), lrn.sac.actor.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert RunFolder.load_checkpoint(path)["config"]["reward"]["demo_pairs"] == 5
 
 
 @pytest.mark.parametrize("method", ["tri", "self"])

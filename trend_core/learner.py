@@ -71,8 +71,6 @@ class TrendLearner:
         capacity += rc.demo_pairs * (-(-qc.budget // qc.per_round) + 1)
         self.prefs = PreferenceDataset(obs_dim, act_dim, rc.segment_length, capacity)
         self.demos = demos if demos is not None and len(demos) > 0 else None
-        if rc.demo_pairs and self.demos is None:
-            raise ValueError("reward.demo_pairs > 0 needs demonstrations, and this learner has none")
         self.demo_rng = np.random.default_rng([seed, 1_2018])  # its own: the pairs never move other draws
         self._round_demo: dict[str, float] = {}
         self.expert: ReplayBuffer | None = None
@@ -257,9 +255,13 @@ class TrendLearner:
         label demonstrations as preferred to the agent's clips). Their truth is not stored (they stay
         out of the clean ratio, which measures the labeller's labels); the share that the true returns
         agree with is returned for the round's record."""
+        if n > 0 and self.demos is None:
+            # Raised here, not when the learner is built: a learner built only to load a policy
+            # (trend eval on a checkpoint of such a run) has no demos and never trains a round.
+            raise ValueError("reward.demo_pairs > 0 needs demonstrations, and this learner has none")
         n = min(n, self.prefs.capacity - len(self.prefs))
         ids = self.pool.ids()
-        if n <= 0 or self.demos is None or len(ids) == 0:
+        if n <= 0 or len(ids) == 0:
             return {}
         L = self.cfg.reward.segment_length
         rng = self.demo_rng
