@@ -46,6 +46,10 @@ def subscriber(endpoint: str, n: int, decode: bool, ready, result) -> None:
     from services.bus.codec import DECODE_BATCH, BadMessage, decode_segments
     from services.bus.session import zenoh_config
     from services.config import BusConfig
+    from services.heap import keep_freed_heap
+
+    if decode:
+        keep_freed_heap()  # as the learner service does
     q: queue.Queue = queue.Queue()
     with zenoh.open(zenoh_config(BusConfig(listen=[endpoint]))) as s:
         sub = s.declare_subscriber("bench/seg/*", lambda sample: q.put(sample.payload.to_bytes()))
@@ -95,7 +99,9 @@ def codec_costs(reps: int = 3000) -> tuple[int, float, float, float]:
     warm-up."""
     from services.bus import trend_pb2 as pb
     from services.bus.codec import DECODE_BATCH, decode_segment, decode_segments, encode_segment, parse
+    from services.heap import keep_freed_heap
 
+    keep_freed_heap()  # as the learner service does (both decoders timed below run with it)
     rng = np.random.default_rng(0)
     seg = make_segment(rng)
     raws = [encode_segment(make_segment(rng), "bench", "hammer-v3", seq=i).SerializeToString() for i in range(200)]

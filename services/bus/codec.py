@@ -254,31 +254,30 @@ def decode_segments(payloads: Sequence[bytes], run: str, obs_dim: int | None = N
     physics=False)`` gives for it, the Segment or the BadMessage it raises.
 
     Checked one at a time, a segment costs a dozen numpy calls; here the float checks run once over
-    every segment of the same layout (one dot product per float block, one |action| reduction) and
+    a few segments of the same layout (a max and a min per float block, one |action| reduction) and
     the arrays are views of one copy. Size and flag checks stay per segment (they are byte lengths).
-    A segment that fails them, or a layout group whose batch check fails, is decoded on its own,
-    so that each bad segment is named as ``decode_segment`` names it and the good ones still pass.
-    Callers hand it ``DECODE_BATCH`` payloads at a time: measured on the transport benchmark's
-    segments, 16 at a time cost half as much per segment as one at a time, and 200 at once cost more
-    than 16 (the messages and arrays of the whole batch fall out of cache)."""
+    A segment that fails them, or a group whose batch check fails, is decoded on its own, so that
+    each bad segment is named as ``decode_segment`` names it and the good ones still pass.
+    Callers hand it ``DECODE_BATCH`` payloads at a time (measured on the transport benchmark's
+    segments: 16 at a time cost about 0.6 of one at a time, 200 at once more than 16), in a process
+    whose freed heap stays mapped (``services.heap.keep_freed_heap``: without it each batch's joined
+    blocks are fresh pages, and batches cost more than single segments)."""
     out: list = [None] * len(payloads)
-    for c in range(0, len(payloads), DECODE_BATCH):
-        groups: dict[tuple[int, int, int], list] = {}
-        for i in range(c, min(c + DECODE_BATCH, len(payloads))):
-            try:
-                m = parse(pb.Segment, payloads[i])
-            except BadMessage as e:
-                out[i] = (None, e)
-                continue
-            cheap = _cheap_checks(m, run, obs_dim, act_dim, seg_len, task)
-            if cheap is None:
-                out[i] = (m, _one(m, run, obs_dim, act_dim, seg_len, task))
-            else:
-                groups.setdefault(cheap[0], []).append((i, m, *cheap[1:]))
-        for (h, od, ad), members in groups.items():
-            _decode_chunk(members, h, od, ad, out, run, obs_dim, act_dim, seg_len, task)
+    groups: dict[tuple[int, int, int], list] = {}  # layout (h, obs_dim, act_dim) -> its segments
+    for i, payload in enumerate(payloads):
+        try:
+            m = parse(pb.Segment, payload)
+        except BadMessage as e:
+            out[i] = (None, e)
+            continue
+        cheap = _cheap_checks(m, run, obs_dim, act_dim, seg_len, task)
+        if cheap is None:
+            out[i] = (m, _one(m, run, obs_dim, act_dim, seg_len, task))
+        else:
+            groups.setdefault(cheap[0], []).append((i, m, *cheap[1:]))
+    for (h, od, ad), members in groups.items():
+        _decode_chunk(members, h, od, ad, out, run, obs_dim, act_dim, seg_len, task)
     return out
-
 
 
 def _decode_chunk(members: list, h: int, od: int, ad: int, out: list, run: str, obs_dim: int | None,

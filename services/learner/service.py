@@ -37,6 +37,7 @@ from services.bus.codec import (
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig
+from services.heap import keep_freed_heap
 from services.learner.credits import CreditLimiter
 from services.learner.evals import EvalAggregator
 from services.learner.recovery import LabelFetcher, Recovery
@@ -103,6 +104,7 @@ class LearnerService:
 
     # ---- lifecycle ---------------------------------------------------------------------
     def _open(self) -> None:
+        keep_freed_heap()  # the batched segment check's blocks stay in the heap (services/heap.py)
         s = self.session = open_session(self.cfg.bus)
         k = self.keys
         self.seg_inbox = Inbox(s, k.segments, self.drops, maxsize=20_000)
