@@ -134,15 +134,16 @@ def _protocol_sets(protocol: str, method: str, seed: int) -> list[str]:
     return learn.run_sets(method, "button-press-v3", 0.4, seed, learn.PROTOCOLS[protocol]["set"])
 
 
-@pytest.mark.parametrize("protocol", ["cpu-anchor-r4-pess", "cpu-anchor-r4-fp"])
-def test_a_variant_protocols_committed_runs_ran_with_its_settings(protocol):
+@pytest.mark.parametrize(("protocol", "trend_seeds"), [("cpu-anchor-r4-pess", 3), ("cpu-anchor-r4-fp", 3),
+                                                       ("cpu-anchor-r4-fp-dp", 2)])
+def test_a_variant_protocols_committed_runs_ran_with_its_settings(protocol, trend_seeds):
     """The TREND seeds in learn_cpu-anchor-r4-pess/ and learn_cpu-anchor-r4-fp/ were started as
     cpu-anchor-r4 runs with --set sac.reward_pessimism=1.0 or --set bc.frozen_prior_weight=0.02
     (some from screens, some under the variant's own name); either way they are that variant's runs
     (a re-run with --protocol <variant> reads them back instead of training again), and not
     cpu-anchor-r4's. The frozen pull's oracle runs (the pull acts on the oracle's BC prior too) are
-    checked the same way."""
-    assert len(list((RUNS / f"learn_{protocol}").glob("trend_*"))) >= 3
+    checked the same way, and so are the demo-pairs screen's two seeds (learn_cpu-anchor-r4-fp-dp/)."""
+    assert len(list((RUNS / f"learn_{protocol}").glob("trend_*"))) >= trend_seeds
     for folder in sorted((RUNS / f"learn_{protocol}").glob("*_button-press-v3_*")):
         method, seed = folder.name.split("_")[0], int(folder.name.rsplit("_s", 1)[1])
         recorded = learn.recorded_config(json.loads((folder / "bench_run.json").read_text()))
