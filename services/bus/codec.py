@@ -114,7 +114,7 @@ def decode_array(msg: pb.Array, name: str, dtype: str | None = None, shape: tupl
 # ---- segments -------------------------------------------------------------------------------
 # A segment travels as one float32 block (obs, actions, rewards), one byte per flag (successes,
 # terminals) and one float64 block of physics, each laid out by a few sizes: a receiver checks it
-# with one length check and one finiteness reduction per block, where one Array per field cost a
+# with one length check and one finiteness check per block, where one Array per field cost a
 # dozen Python-level checks per segment (the receiver's share of bench/transport.py).
 _F4, _F8, _U1, _BOOL = np.dtype("<f4"), np.dtype("<f8"), np.dtype("u1"), np.dtype(bool)
 
