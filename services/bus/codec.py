@@ -116,7 +116,8 @@ def decode_array(msg: pb.Array, name: str, dtype: str | None = None, shape: tupl
 # terminals) and one float64 block of physics, each laid out by a few sizes: a receiver checks it
 # with one length check and one finiteness check per block, where one Array per field cost a
 # dozen Python-level checks per segment (the receiver's share of bench/transport.py).
-_F4, _F8, _U1, _BOOL = np.dtype("<f4"), np.dtype("<f8"), np.dtype("u1"), np.dtype(bool)
+_F4, _F8, _BOOL = np.dtype("<f4"), np.dtype("<f8"), np.dtype(bool)
+_max, _min = np.maximum.reduce, np.minimum.reduce  # the ufuncs' reduce, without ndarray.max's wrapper
 
 
 def _raw(a, dtype: np.dtype) -> bytes:
@@ -365,8 +366,6 @@ def _decode_steps(st: pb.Steps, obs_dim: int | None, act_dim: int | None, seg_le
     return (f[:n_obs].reshape(h + 1, od), f[n_obs:n_obs + n_act].reshape(h, ad), f[n_obs + n_act:],
             flags[:h], flags[h:])
 
-
-_max, _min = np.maximum.reduce, np.minimum.reduce  # the ufuncs' reduce, without ndarray.max's wrapper
 
 
 def true_return(m: pb.Segment) -> float:
