@@ -367,7 +367,6 @@ def _decode_steps(st: pb.Steps, obs_dim: int | None, act_dim: int | None, seg_le
             flags[:h], flags[h:])
 
 
-
 def true_return(m: pb.Segment) -> float:
     """The sum of a stored (already validated) segment's ground-truth rewards, in either layout,
     without decoding the rest."""
