@@ -138,6 +138,11 @@ PROTOCOLS = {
     # 95% of such pairs agreed with the true returns, against the teacher's 60%. Every method with demos
     # gets them alike; the oracle and BC never train r_hat, so theirs are cpu-anchor-r4-fp's and cpu-anchor's.
     "cpu-anchor-r4-fp-dp": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "reward.demo_pairs=100"]),
+    # Its pairs tapered (2026-12-23): 100 a round at the start, linearly fewer to none at 100k. In its
+    # seed 3/4 screen the new pairs' agreement with the true returns fell to 0.61-0.69 by 100k as the
+    # policy learned, and r_hat's pool ranking fell with it on seed 4 (0.91 at 40k, 0.81 at 100k).
+    "cpu-anchor-r4-fp-dpt": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "reward.demo_pairs=100",
+                                      "reward.demo_pairs_end=0", "reward.demo_pairs_decay_steps=100000"]),
     # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,600 in 38 rounds. At
     # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,800
     # are worth ~150 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.

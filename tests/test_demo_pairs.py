@@ -19,9 +19,10 @@ from trend_core.reward_training import PreferenceDataset, RewardTrainer
 OBS, ACT, H, T = 6, 2, 10, 30  # segments of 10 steps, episodes (and the demo) of 30
 
 
-def _cfg(demo_pairs: int, **bc):
+def _cfg(demo_pairs: int, reward: dict | None = None, **bc):
     return load_config(environ={}, overrides={
-        "reward": {"hidden": 32, "segment_length": H, "epochs": 4, "early_stop_acc": 1.0, "demo_pairs": demo_pairs},
+        "reward": {"hidden": 32, "segment_length": H, "epochs": 4, "early_stop_acc": 1.0, "demo_pairs": demo_pairs,
+                   **(reward or {})},
         "query": {"per_round": 12, "budget": 120},
         "sac": {"hidden": 16, "batch_size": 8, "seed_steps": 0},
         "demos": {"num_demos": 1}, "bc": bc, "train": {"device": "cpu", "seed": 3}})
@@ -81,6 +82,26 @@ def test_demo_pairs_teach_r_hat_to_rank_the_demo_above_the_agent_where_coin_flip
 
     assert demo_ranked_above_agent(20) >= 0.95
     assert demo_ranked_above_agent(0) < 0.8
+
+
+def test_a_tapered_schedule_adds_fewer_pairs_each_round_down_to_its_end_and_keeps_the_stored_ones():
+    lrn = TrendLearner(_cfg(demo_pairs=20, reward={"demo_pairs_end": 0, "demo_pairs_decay_steps": 1000}),
+                       OBS, ACT, _demos())
+    rng = np.random.default_rng(0)
+    added = []
+    for r, step in enumerate((100, 500, 750, 1000, 4000)):
+        lrn.env_steps = step - 3 * T  # the round's three episodes bring it to ``step`` when it opens
+        before = lrn.prefs.n_demo
+        rec = _round(lrn, rng, range(3 * r, 3 * r + 3))
+        added.append(lrn.prefs.n_demo - before)
+        assert rec["demo_pairs_total"] == lrn.prefs.n_demo
+    assert added == [18, 10, 5, 0, 0]  # 20 * (1 - step / 1000), rounded
+    assert lrn.prefs.labels == 5 * 12  # the labeller's queries are not tapered
+
+
+def test_a_demo_pairs_taper_that_would_grow_stops_the_config_naming_the_key():
+    with pytest.raises(ConfigError, match="reward.demo_pairs_end"):
+        _cfg(demo_pairs=5, reward={"demo_pairs_end": 6})
 
 
 def test_a_resumed_learner_draws_the_demo_pairs_the_uninterrupted_one_draws():

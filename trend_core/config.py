@@ -109,11 +109,20 @@ class RewardConfig(_Section):
     # carries (1 - 2 eps)^2 = 4% of a clean label's information; 95% of such pairs agreed with the
     # true returns at 20k steps of a Button-Press run (BC policy, 60% success).
     demo_pairs: int = Field(0, ge=0)
+    # Beyond the paper (None: demo_pairs every round): the pairs a round adds move linearly from
+    # demo_pairs to demo_pairs_end over demo_pairs_decay_steps env steps. A pair says "the demo
+    # beats the agent at this phase", which stops being true as the agent learns the task: in two
+    # Button-Press runs the new pairs' agreement with the true returns fell from 0.92-0.99 at 10-30k
+    # steps to 0.61-0.69 by 100k, while the pairs already stored keep the agreement they had.
+    demo_pairs_end: int | None = Field(None, ge=0)
+    demo_pairs_decay_steps: int = Field(100_000, ge=1)
 
     @model_validator(mode="after")
     def _recent_pair(self) -> RewardConfig:
         if (self.recent_labels > 0) != (self.recent_epochs > 0):
             raise ValueError("reward.recent_labels and reward.recent_epochs go together: set both > 0, or neither")
+        if self.demo_pairs_end is not None and self.demo_pairs_end > self.demo_pairs:
+            raise ValueError("reward.demo_pairs_end must not exceed reward.demo_pairs (the schedule only tapers)")
         return self
 
 

@@ -243,11 +243,18 @@ class TrendLearner:
         if background:
             self._frozen_reward = copy.deepcopy(self.ensemble)
         self._new_label_agreement = self.new_label_agreement(self.labels_trained, len(self.prefs))
-        self._round_demo = self.add_demo_pairs(self.cfg.reward.demo_pairs)
+        self._round_demo = self.add_demo_pairs(self.demo_pairs_now())
         data = LabelPrefix(self.prefs)
         self.labels_trained = len(data)
         fresh = self.reward_trainer.start_round(len(data))
         return lambda: self.reward_trainer.run_round(data, fresh)
+
+    def demo_pairs_now(self) -> int:
+        """How many demo pairs a round opened now adds: reward.demo_pairs, or its taper (demo_pairs_end)."""
+        rc = self.cfg.reward
+        if rc.demo_pairs_end is None:
+            return rc.demo_pairs
+        return round(linear_schedule(self.env_steps, rc.demo_pairs, rc.demo_pairs_end, rc.demo_pairs_decay_steps))
 
     def add_demo_pairs(self, n: int) -> dict[str, float]:
         """reward.demo_pairs: ``n`` pairs of (a demo window, a pool segment that starts at the same
