@@ -303,13 +303,14 @@ def main_checkpoint(args) -> dict:
     n = len(prefs["y"]) if args.first is None else min(args.first, len(prefs["y"]))
     if args.quick:
         n, args.seeds = min(n, 300), 1
-    keep = (prefs["y"][:n] >= 0) & ~np.isnan(prefs["y_true"][:n])  # answered pairs whose truth is known
-    if args.replay and run_reward.get("demo_pairs"):
-        # reward.demo_pairs sit between the rounds' labels and carry no truth: a replay would train
-        # on the labels alone and not retrace the run
-        raise SystemExit(f"{args.checkpoint}: --replay cannot retrace a run with reward.demo_pairs; "
-                         "use --checkpoint without --replay (the labeller's labels only)")
-    obs, act, y, y_true = (prefs[k][:n][keep] for k in ("obs", "act", "y", "y_true"))
+    demo_all = np.asarray(prefs.get("demo", np.zeros(len(prefs["y"]), bool)), bool)[:n]
+    known = (prefs["y"][:n] >= 0) & ~np.isnan(prefs["y_true"][:n])  # answered pairs whose truth is known
+    # A replay keeps a run's demo pairs (reward.demo_pairs) where the run had them, between its rounds'
+    # labels: they carry no truth, but the run trained on them. One round on all labels leaves them out.
+    keep = known | demo_all if args.replay else known
+    obs, act, y, y_true, demo = (a[:n][keep] for a in (*(prefs[k] for k in ("obs", "act", "y", "y_true")), demo_all))
+    if args.replay and demo.any():
+        print(f"{args.checkpoint}: replaying with the run's {int(demo.sum())} demo pairs", file=sys.stderr)
     if not len(y):
         raise SystemExit(f"{args.checkpoint}: no labelled pairs with a known true preference")
     epochs = 6 if args.quick else (args.epochs or run_reward["epochs"])
@@ -319,10 +320,10 @@ def main_checkpoint(args) -> dict:
     pick = np.random.default_rng(5).choice(ids, min(400, len(ids)), replace=False)
     pool_obs, pool_act = pool.stack(pick)
     pool_true = np.array([pool.get(int(i)).true_return for i in pick])
-    decided = y_true != 0.5
+    decided = (y_true != 0.5) & ~demo
     noise = float((y[decided] != y_true[decided]).mean())
-    print(f"{args.checkpoint}: {len(y)} labelled pairs, label noise {noise:.3f}, pool {len(pick)} segments, "
-          f"{epochs} epochs", file=sys.stderr)
+    print(f"{args.checkpoint}: {int((~demo).sum())} labelled pairs, label noise {noise:.3f}, "
+          f"pool {len(pick)} segments, {epochs} epochs", file=sys.stderr)
     summary: dict[str, dict] = {}
     run_seed = int(ck["config"]["train"]["seed"])
     for v in args.variants:
@@ -344,7 +345,7 @@ def main_checkpoint(args) -> dict:
             data = PreferenceDataset(obs.shape[-1], act.shape[-1], obs.shape[2], len(y))
             t = time.time()
             if args.replay:
-                rounds = replay_rounds(trainer, data, obs, act, y, y_true, int(run_cfg["query"]["per_round"]))
+                rounds = replay_rounds(trainer, data, obs, act, y, y_true, int(run_cfg["query"]["per_round"]), demo)
                 stats = rounds[-1]
             else:
                 data.add(obs, act, y, y_true)
@@ -372,7 +373,8 @@ def main_checkpoint(args) -> dict:
     for v, r in summary.items():
         print(f"{v:16s} {r['clean_ratio']:6.3f} {r['clean_ratio_last_epoch']:11.3f} "
               f"{r['clean_ratio_last_round']:11.3f} {r['pool_rank_acc']:10.3f}", file=sys.stderr)
-    out = {"bench": "denoise", "checkpoint": str(args.checkpoint), "pairs": int(len(y)), "label_noise": noise,
+    out = {"bench": "denoise", "checkpoint": str(args.checkpoint), "pairs": int((~demo).sum()),
+           "demo_pairs": int(demo.sum()), "label_noise": noise,
            "epochs": epochs, "seeds": args.seeds, "replay": args.replay, "set": args.overrides,
            "variants": summary}
     if "tri" in summary and "none" in summary:
@@ -382,15 +384,25 @@ def main_checkpoint(args) -> dict:
 
 
 def replay_rounds(trainer: RewardTrainer, data: PreferenceDataset, obs: np.ndarray, act: np.ndarray,
-                  y: np.ndarray, y_true: np.ndarray, batch: int) -> list:
-    """The learner's reward rounds on a recorded label stream: after each ``batch`` labels, one round
-    on everything so far (the trainer re-initialises or carries its models as its config says).
-    The checkpoint does not record round boundaries, so a run whose rounds lost queries (timeouts,
-    skipped pairs) is cut every ``batch`` answered labels: close to its rounds, not exactly them."""
+                  y: np.ndarray, y_true: np.ndarray, batch: int, demo: np.ndarray | None = None) -> list:
+    """The learner's reward rounds on a recorded label stream: one round on everything so far after
+    each round's pairs (the trainer re-initialises or carries its models as its config says).
+    A round is its labels, then its demo pairs (reward.demo_pairs, marked in ``demo``), so a label
+    after a demo pair opens the next round. The checkpoint does not record round boundaries
+    otherwise: labels alone are cut every ``batch``, so a run whose rounds lost queries (timeouts,
+    skipped pairs) is replayed close to its rounds, not exactly them."""
+    demo = np.zeros(len(y), bool) if demo is None else demo
+    ends = []
+    labels = demos = 0
+    for i in range(len(y)):
+        if not demo[i] and (demos or labels == batch):
+            ends.append(i)
+            labels = demos = 0
+        labels, demos = labels + (not demo[i]), demos + bool(demo[i])
     rounds = []
-    for start in range(0, len(y), batch):
-        sl = slice(start, start + batch)
-        data.add(obs[sl], act[sl], y[sl], y_true[sl])
+    for start, stop in zip([0, *ends], [*ends, len(y)], strict=True):
+        sl = slice(start, stop)
+        data.add(obs[sl], act[sl], y[sl], y_true[sl], demo[sl])
         rounds.append(trainer.train_round(data))
     return rounds
 

@@ -104,6 +104,23 @@ def test_replay_with_the_runs_settings_retraces_its_rounds_exactly(finished_run)
     assert none[-1] == pytest.approx(1 - out["label_noise"], abs=1e-4)
 
 
+def test_replay_of_a_demo_pairs_run_retraces_its_rounds_with_the_pairs_where_the_run_had_them(tmp_path):
+    overrides = json.loads(json.dumps(TINY))
+    overrides["reward"]["demo_pairs"] = 6
+    cfg = load_config(environ={}, overrides=overrides)
+    trainer = Trainer(cfg, tmp_path, progress=False)
+    trainer.train()
+    trainer.close()
+    online = RunFolder(tmp_path).read_metrics("reward")
+    assert [r["demo_pairs_total"] for r in online] == [6, 12, 18, 24]
+    res = _denoise("--checkpoint", str(RunFolder(tmp_path).latest_checkpoint()), "--replay", "--variants", "tri",
+                   "--seeds", "1", "--threads", "1")
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert (out["pairs"], out["demo_pairs"]) == (80, 24)
+    assert out["variants"]["tri"]["round_clean_ratio"] == pytest.approx([r["clean_ratio"] for r in online], abs=1e-4)
+
+
 def test_replay_and_set_are_refused_without_a_checkpoint_and_bad_keys_named():
     res = _denoise("--replay")
     assert res.returncode == 2 and "need --checkpoint" in res.stderr
