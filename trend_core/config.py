@@ -121,6 +121,10 @@ class RewardConfig(_Section):
     def _recent_pair(self) -> RewardConfig:
         if (self.recent_labels > 0) != (self.recent_epochs > 0):
             raise ValueError("reward.recent_labels and reward.recent_epochs go together: set both > 0, or neither")
+        return self
+
+    @model_validator(mode="after")
+    def _demo_pairs_taper(self) -> RewardConfig:
         if self.demo_pairs_end is not None and self.demo_pairs_end > self.demo_pairs:
             raise ValueError("reward.demo_pairs_end must not exceed reward.demo_pairs (the schedule only tapers)")
         return self
