@@ -213,9 +213,11 @@ def test_role_commands_start_alone_and_reject_bad_config(tmp_path):
 
 
 def test_an_actor_with_several_envs_feeds_the_learner_and_keeps_the_ratio(tmp_path):
+    # With pink exploration noise (sac.noise_beta): each env draws its own sequence an episode, and
+    # the batched policy call takes one row of it per env.
     conf = write_config(tmp_path / "c.toml", steps=800)
     la = Launcher(str(conf), tmp_path / "run", actors=1, steps=800,
-                  extra_env={"MUJOCO_GL": "egl", "TREND_ACTOR__NUM_ENVS": "3"})
+                  extra_env={"MUJOCO_GL": "egl", "TREND_ACTOR__NUM_ENVS": "3", "TREND_SAC__NOISE_BETA": "1"})
     assert la.run(display=False, max_wall_s=240) == 0
     st = status(la.run_dir)
     assert st["done"] and st["env_steps"] >= 800 and st["updates"] == st["env_steps"] - 100

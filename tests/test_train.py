@@ -102,6 +102,22 @@ class _Killed(Exception):
     pass
 
 
+def kill_and_resume(cfg, run_dir, at: int = 300) -> None:
+    """Train ``cfg()`` into ``run_dir``, kill the run once it has taken ``at`` env steps, then resume
+    it to the end from its last checkpoint."""
+    killed = Trainer(cfg(), run_dir, progress=False)
+
+    def kill(_action):
+        if killed.learner.env_steps >= at:
+            raise _Killed
+    with pytest.raises(_Killed):
+        killed.train(on_step=kill)
+    killed.close()
+    resumed = Trainer(cfg(), run_dir, progress=False)
+    resumed.train(resume=True)
+    resumed.close()
+
+
 def test_a_run_killed_after_a_checkpoint_resumes_without_a_second_checkpoint_or_evaluation(tmp_path):
     """Killed between two checkpoints and resumed, a run has the same checkpoints and the same
     evaluations, once each, as the run that never stopped."""
@@ -111,17 +127,7 @@ def test_a_run_killed_after_a_checkpoint_resumes_without_a_second_checkpoint_or_
     straight = Trainer(cfg(), tmp_path / "straight", progress=False)
     straight.train()
     straight.close()
-    killed = Trainer(cfg(), tmp_path / "killed", progress=False)
-
-    def kill_past_300(_action):
-        if killed.learner.env_steps >= 300:
-            raise _Killed
-    with pytest.raises(_Killed):
-        killed.train(on_step=kill_past_300)
-    killed.close()
-    resumed = Trainer(cfg(), tmp_path / "killed", progress=False)
-    resumed.train(resume=True)
-    resumed.close()
+    kill_and_resume(cfg, tmp_path / "killed")
 
     def ckpts(run):
         return sorted(p.name for p in (tmp_path / run / "checkpoints").glob("*.pt"))

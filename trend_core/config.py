@@ -232,6 +232,11 @@ class SACConfig(_Section):
     # (the oracle without the BC prior: 100% at 60k, 50% at 80k); the average moves a step only as
     # far as the recent updates agree.
     actor_avg_tau: float = Field(0.0, ge=0, le=1)
+    # Beyond the paper (0: SAC's white noise): the colour of the acting policy's exploration noise,
+    # power spectrum ~ 1/f^beta over each episode (1: pink, Eberhard et al. 2023; 2: red). Same
+    # per-step N(0, 1), correlated over time, so a BC-initialised policy at a small temperature
+    # strays from the demo's path instead of jittering around it (trend_core/exploration.py).
+    noise_beta: float = Field(0.0, ge=0, le=3)
 
     @model_validator(mode="after")
     def _log_std_order(self) -> SACConfig:

@@ -17,6 +17,7 @@ from trend_core.config import TrendConfig
 from trend_core.demos import load_demos
 from trend_core.envs import make_env, task_spec
 from trend_core.evaluation import EvalClip, evaluate, scheduled_eval_env, summary
+from trend_core.exploration import EpisodeNoise
 from trend_core.learner import TrendLearner, resolve_device
 from trend_core.runfolder import RunFolder
 from trend_core.sac import as_floats
@@ -51,6 +52,9 @@ class Trainer:
         self.learner = TrendLearner(cfg, spec.obs_dim, spec.act_dim, load_demos(cfg), resolve_device(t.device))
         self.teacher = ScriptedTeacher(cfg.teacher, np.random.default_rng([cfg.teacher.seed, t.seed]))
         self.rng = np.random.default_rng([t.seed, 17])
+        # sac.noise_beta: the acting noise's colour, one sequence an episode (white: torch's own, as before)
+        self.noise = (EpisodeNoise(cfg.sac.noise_beta, spec.act_dim, self.env.max_steps,
+                                   np.random.default_rng([t.seed, 23])) if cfg.sac.noise_beta > 0 else None)
         self.episode = 0
         self.next_eval_at = 0
         self.next_ckpt_at = t.checkpoint_every
@@ -65,7 +69,8 @@ class Trainer:
                 "driver": {"episode": self.episode, "next_eval_at": self.next_eval_at,
                            "next_ckpt_at": self.next_ckpt_at,
                            "rng": self.rng.bit_generator.state, "env_rng": self.env.rng_state(),
-                           "eval_env_rng": self.eval_env.rng_state()},
+                           "eval_env_rng": self.eval_env.rng_state(),
+                           **({"noise_rng": self.noise.rng.bit_generator.state} if self.noise else {})},
                 "config": self.cfg.model_dump()}
 
     def load_state_dict(self, s: dict) -> None:
@@ -78,6 +83,8 @@ class Trainer:
         self.rng.bit_generator.state = d["rng"]
         self.env.set_rng_state(d["env_rng"])
         self.eval_env.set_rng_state(d["eval_env_rng"])
+        if self.noise is not None and "noise_rng" in d:  # checkpoints fall between episodes: the state is all
+            self.noise.rng.bit_generator.state = d["noise_rng"]
 
     def checkpoint(self) -> Path:
         return self.run.save_checkpoint(self.state_dict(), self.learner.env_steps, self.cfg.train.checkpoint_keep)
@@ -99,12 +106,14 @@ class Trainer:
         rec = SegmentRecorder(cfg.reward.segment_length, record_physics=False)
         obs = self.env.reset()
         rec.start(obs, t0=0)
+        if self.noise is not None:
+            self.noise.start()
         ep_ret, ep_succ, t, done, act_sum = 0.0, False, 0, False, 0.0
         while not done:
             if lrn.env_steps < cfg.sac.seed_steps and self.random_seed_actions:
                 action = self.rng.uniform(-1, 1, self.env.act_dim).astype(np.float32)
             else:
-                action = lrn.act(obs)
+                action = lrn.act(obs, noise=None if self.noise is None else self.noise.next())
             if on_step is not None:
                 on_step(action)
             obs, r, s, done = self.env.step(action)

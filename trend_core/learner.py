@@ -442,8 +442,8 @@ class TrendLearner:
             info = self.sac.update(crit, crit["obs"])
         return info
 
-    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        return self.sac.act(obs, deterministic)
+    def act(self, obs: np.ndarray, deterministic: bool = False, noise: np.ndarray | None = None) -> np.ndarray:
+        return self.sac.act(obs, deterministic, noise)
 
     def policy_weights(self) -> tuple[int, bytes]:
         """(version, serialized actor state_dict) for actors."""

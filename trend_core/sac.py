@@ -202,10 +202,18 @@ class SAC:
         return contextlib.nullcontext()
 
     @torch.no_grad()
-    def act(self, obs, deterministic: bool = False):
+    def act(self, obs, deterministic: bool = False, noise: np.ndarray | None = None):
+        """One action. Deterministic actions are the evaluated policy's; sampled ones explore with the
+        online actor, with torch's white noise or the given standard-normal ``noise`` (act_dim,)
+        (sac.noise_beta's coloured noise): tanh(mu + sigma * noise)."""
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
-        # Deterministic actions are the evaluated policy's; sampled ones explore with the online actor.
-        a = self.eval_actor.mean_action(o) if deterministic else self.actor.sample(o)[0]
+        if deterministic:
+            a = self.eval_actor.mean_action(o)
+        elif noise is None:
+            a = self.actor.sample(o)[0]
+        else:
+            mu, log_std = self.actor(o)
+            a = torch.tanh(mu + log_std.exp() * torch.as_tensor(noise, dtype=mu.dtype, device=mu.device))
         return a.squeeze(0).cpu().numpy()
 
     def _critic_loss(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor, reward: torch.Tensor,
@@ -394,10 +402,12 @@ class NumpyPolicy:
         out = self._forward_rows(np.asarray(obs, np.float32))
         return np.tanh(out[..., : out.shape[-1] // 2])
 
-    def sample(self, obs: np.ndarray) -> np.ndarray:
+    def sample(self, obs: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
         """tanh(mu + exp(log_std) * noise), computed in place in the forward pass's own buffer
         (the same operations in the same order as :meth:`_forward`, so the same bits; every
-        temporary on a few-row array costs a microsecond or two of the actor's step)."""
+        temporary on a few-row array costs a microsecond or two of the actor's step). ``noise``:
+        standard-normal rows shaped like the actions (sac.noise_beta's coloured noise), else white
+        noise from this policy's own generator."""
         out = self._forward_rows(np.asarray(obs, np.float32))
         half = out.shape[-1] // 2
         mu, std = out[..., :half], out[..., half:]
@@ -406,7 +416,8 @@ class NumpyPolicy:
         std *= 0.5 * (self.log_std_max - self.log_std_min)
         std += self.log_std_min
         np.exp(std, out=std)
-        noise = self.rng.standard_normal(mu.shape, dtype=np.float32)
+        noise = (self.rng.standard_normal(mu.shape, dtype=np.float32) if noise is None
+                 else np.array(noise, np.float32).reshape(mu.shape))
         noise *= std
         noise += mu
         return np.tanh(noise, out=noise)

@@ -20,6 +20,7 @@ from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig, actor_seed_offset, resolve_actor_id
 from trend_core.envs import MetaWorldEnv
+from trend_core.exploration import EpisodeNoise
 from trend_core.sac import Actor as PolicyNet
 from trend_core.sac import NumpyPolicy
 from trend_core.segments import SegmentRecorder
@@ -54,6 +55,8 @@ class ActorService:
         self.stop_requested = False
         self.learner_stop = False
         self.rng = np.random.default_rng(self.seed)
+        # sac.noise_beta: each env's own coloured noise, a sequence an episode (white: the policy's own)
+        self.noise_rng = np.random.default_rng([self.seed, 23])
         torch.manual_seed(self.seed)
 
     def request_stop(self, *_a) -> None:
@@ -143,12 +146,13 @@ class ActorService:
                 self.learner_stop = True
 
     # ---- acting --------------------------------------------------------------------------
-    def _act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
-        """One action for an observation (act_dim,), or a batch of them for (k, obs_dim)."""
+    def _act(self, obs: np.ndarray, deterministic: bool, noise: np.ndarray | None = None) -> np.ndarray:
+        """One action for an observation (act_dim,), or a batch of them for (k, obs_dim); ``noise``
+        the sampled actions' standard-normal noise, one row each (white from the policy if None)."""
         if not self.have_policy:
             return self.rng.uniform(-1, 1, obs.shape[:-1] + (self.env.act_dim,)).astype(np.float32)
         p = self.np_policy
-        return p.mean_action(obs) if deterministic else p.sample(obs)
+        return p.mean_action(obs) if deterministic else p.sample(obs, noise)
 
     def serve(self, max_episodes: int | None = None) -> None:
         self._open()
@@ -183,8 +187,12 @@ class ActorService:
             obs = env.reset()
             rec.start(obs, env, t0=0)
             self.started_episodes += 1
+            noise = None
+            if self.cfg.sac.noise_beta > 0:
+                noise = EpisodeNoise(self.cfg.sac.noise_beta, env.act_dim, env.max_steps, self.noise_rng)
+                noise.start()
             return {"obs": obs, "rec": rec, "t": 0, "episode": self.started_episodes - 1, "running": False,
-                    "need": min(h, env.max_steps), "version": self.version}
+                    "need": min(h, env.max_steps), "version": self.version, "noise": noise}
 
         for i in range(len(self.envs)):
             states[i] = begin_episode(i)
@@ -202,7 +210,10 @@ class ActorService:
                     self.control_inbox.q.put(item)
                 self._poll_inboxes()
                 continue
-            actions = self._act(np.stack([states[i]["obs"] for i in active]), deterministic=False)
+            noise = None
+            if self.cfg.sac.noise_beta > 0:
+                noise = np.stack([states[i]["noise"].next() for i in active])
+            actions = self._act(np.stack([states[i]["obs"] for i in active]), deterministic=False, noise=noise)
             boundary = False
             for i, action in zip(active, actions, strict=True):
                 st, env = states[i], self.envs[i]
