@@ -143,6 +143,20 @@ PROTOCOLS = {
     # policy learned, and r_hat's pool ranking fell with it on seed 4 (0.91 at 40k, 0.81 at 100k).
     "cpu-anchor-r4-fp-dpt": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "reward.demo_pairs=100",
                                       "reward.demo_pairs_end=0", "reward.demo_pairs_decay_steps=100000"]),
+    # The frozen pull's protocol acting with pink noise (2026-12-23, sac.noise_beta = 1, Eberhard et al.
+    # 2023), every method alike. On its weak seeds the policy presses the buttons left of centre (where
+    # the one demo's is) and misses those right of it: at 100k, 20 episodes each, success 100% for
+    # button x < 0 against 0% (seed 0 of -dp) and 20% (seed 3 of -fp) for x > 0, and in seed 0's last
+    # 100 replay episodes none with the button at x > 0.03 brought the hand within 2 cm of its x.
+    # White noise at sigma ~0.1 averages out within a few steps; pink noise's sum over 100 steps
+    # spreads ~5x as far (tests/test_exploration.py), so the hand's path drifts with it.
+    "cpu-anchor-r4-fp-pink": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "sac.noise_beta=1"]),
+    # Pink noise with the pessimistic reward (2026-12-23): on seed 4 of -pink the noise took the policy
+    # to states no label covered (the hand far right and up), r_hat rated them above the expert's
+    # successes and success fell from 85% at 40k to 43%; mean minus spread of the standardised members
+    # is lowest exactly where they disagree, off the labelled states.
+    "cpu-anchor-r4-fp-pink-pess": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "sac.noise_beta=1",
+                                            "sac.reward_pessimism=1.0"]),
     # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,600 in 38 rounds. At
     # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,800
     # are worth ~150 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.
