@@ -157,6 +157,11 @@ PROTOCOLS = {
     # is lowest exactly where they disagree, off the labelled states.
     "cpu-anchor-r4-fp-pink-pess": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "sac.noise_beta=1",
                                             "sac.reward_pessimism=1.0"]),
+    # The demo pairs with pink noise and the pessimistic reward (2026-12-23): -dp's weakest seed (0,
+    # 57%) never reached the buttons right of centre, which pink noise did on its 20k checkpoint
+    # (probe: 0% -> 19%), and -pink-pess held seed 4 (68% against -pink's 43%) but not -dp's 73%.
+    "cpu-anchor-r4-fp-dp-pink-pess": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "reward.demo_pairs=100",
+                                               "sac.noise_beta=1", "sac.reward_pessimism=1.0"]),
     # The same with twice the labels (2026-12-22): 200 queries every 2.5k steps, 7,600 in 38 rounds. At
     # eps 0.4 a label carries (1 - 2 eps)^2 = 4% of a clean label's information, so cpu-anchor-r4's 3,800
     # are worth ~150 clean ones; the paper's 20,000 would make fresh rounds cost more than the run's SAC.
