@@ -167,16 +167,30 @@ def _same(a, b) -> bool:
 @st.composite
 def segment_batches(draw) -> tuple[list[bytes], int | None, int | None]:
     """A learner's drain: well-formed segments (several of one layout), some damaged, some carrying
-    one NaN or an action out of range, in any order, and the dims the receiver expects (or None)."""
+    one NaN, an action out of range, a flag byte that is not 0 or 1, or finite values so large that
+    their sum overflows (the batch check's sum must not call them non-finite), in any order, and the
+    dims the receiver expects (or None)."""
     first = draw(segments())
     pool = [first] + draw(st.lists(segments(), max_size=3))
     out = []
     for _ in range(draw(st.integers(1, 12))):
         seg = draw(st.sampled_from(pool))
         payload = encode_segment(seg, RUN, TASK, seq=len(out)).SerializeToString()
-        kind = draw(st.sampled_from(["good", "good", "good", "mangled", "nan", "action"]))
+        kind = draw(st.sampled_from(["good", "good", "good", "mangled", "nan", "action", "flag", "huge"]))
         if kind == "mangled":
             payload = draw(mangled(payload))
+        elif kind == "flag":
+            m = parse(pb.Segment, payload)
+            flags = bytearray(m.steps.flags)
+            flags[draw(st.integers(0, len(flags) - 1))] = draw(st.integers(2, 255))
+            m.steps.flags = bytes(flags)
+            payload = m.SerializeToString()
+        elif kind == "huge":
+            m = parse(pb.Segment, payload)
+            a = np.frombuffer(m.steps.f32, np.float32).copy()
+            a[-seg.length:] = np.finfo(np.float32).max  # the rewards: finite, their sum is not
+            m.steps.f32 = a.tobytes()
+            payload = m.SerializeToString()
         elif kind != "good":
             m = parse(pb.Segment, payload)
             a = np.frombuffer(m.steps.f32, np.float32).copy()
