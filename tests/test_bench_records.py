@@ -145,7 +145,7 @@ def test_a_variant_protocols_committed_runs_ran_with_its_settings(protocol, tren
     cpu-anchor-r4's. The frozen pull's oracle runs (the pull acts on the oracle's BC prior too) are
     checked the same way, and so are the demo-pairs runs (learn_cpu-anchor-r4-fp-dp/, seeds 0, 1, 3, 4)
     the tapered ones (learn_cpu-anchor-r4-fp-dpt/, seeds 3, 4) and the pink-noise ones (-pink and
-    -pink-pess, 3 and 4)."""
+    -pink-pess, 3 and 4, and -pink-pess's oracle on the same seeds: the noise acts on every method)."""
     assert len(list((RUNS / f"learn_{protocol}").glob("trend_*"))) >= trend_seeds
     for folder in sorted((RUNS / f"learn_{protocol}").glob("*_button-press-v3_*")):
         method, seed = folder.name.split("_")[0], int(folder.name.rsplit("_s", 1)[1])
