@@ -1,10 +1,16 @@
 """Transport: segments over our bus against raw Zenoh pub/sub of the same bytes.
 
 Two processes on loopback. Raw: the publisher puts pre-serialised segment bytes, the subscriber
-counts them. Ours: the publisher encodes each Segment (trend_core object -> protobuf, physics
-included), the subscriber parses and fully validates it back into a Segment (dtype, shape,
+takes each payload's bytes. Ours: the publisher encodes each Segment (trend_core object -> protobuf,
+physics included), the subscriber receives as the learner's inbox does (a callback on Zenoh's
+thread into a queue) and parses and fully validates each payload back into a Segment (dtype, shape,
 finite values, ranges) — the work the learner does per segment. Rate = segments/s at the
-subscriber; both runs use BLOCK congestion control so nothing is dropped.
+subscriber; every run uses BLOCK congestion control so nothing is dropped.
+
+Two raw baselines, interleaved with ours: Zenoh's own FIFO channel drained with recv/try_recv (no
+Python on Zenoh's thread; the fastest raw subscriber measured here, and the one ``"ratio"`` is
+against), and the same callback-into-a-queue receive as ours (``"ratio_callback"``: what the codec
+alone costs, the receive path held equal).
 
 Beside the ratio: encoding and decoding a segment timed alone in this process (no Zenoh), and the
 ratio the subscriber could reach if decoding were the only work it added to raw's per-message
@@ -36,6 +42,29 @@ def make_segment(rng: np.random.Generator):
             qpos=rng.standard_normal((h + 1, 17)), qvel=rng.standard_normal((h + 1, 16)),
             mocap_pos=rng.standard_normal((h + 1, 1, 3)), mocap_quat=rng.standard_normal((h + 1, 1, 4)),
             body_pos=rng.standard_normal((40, 3)), site_pos=rng.standard_normal((12, 3))))
+
+
+def fifo_subscriber(endpoint: str, n: int, ready, result) -> None:
+    """Raw Zenoh at its fastest here: samples wait in Zenoh's own channel, and this thread takes
+    what has arrived (up to 200 at a time) and each payload's bytes."""
+    import zenoh
+
+    from services.bus.session import zenoh_config
+    from services.config import BusConfig
+
+    with zenoh.open(zenoh_config(BusConfig(listen=[endpoint]))) as s:
+        sub = s.declare_subscriber("bench/seg/*", zenoh.handlers.FifoChannel(10_000))
+        ready.set()
+        got, t0 = 0, None
+        while got < n:
+            batch = [sub.recv().payload.to_bytes()]
+            if t0 is None:  # the clock starts at the first arrival
+                t0 = time.perf_counter()
+            while len(batch) < 200 and (sample := sub.try_recv()) is not None:
+                batch.append(sample.payload.to_bytes())
+            got += len(batch)
+        result.put((got - 1) / (time.perf_counter() - t0))
+        sub.undeclare()
 
 
 def subscriber(endpoint: str, n: int, decode: bool, ready, result) -> None:
@@ -132,11 +161,15 @@ def codec_costs(reps: int = 3000) -> tuple[int, float, float, float]:
     return len(raws[0]), out[0], out[1], out[2]
 
 
-def run(n: int, ours: bool, port: int) -> float:
+def run(n: int, mode: str, port: int) -> float:
+    """Segments/s at the subscriber: ``mode`` "ours", "raw" (Zenoh's FIFO channel) or
+    "raw_callback" (our receive path, no codec)."""
     ctx = mp.get_context("spawn")  # open Zenoh sessions after the fork, never before
     ready, result = ctx.Event(), ctx.Queue()
     ep = f"tcp/127.0.0.1:{port}"
-    sub = ctx.Process(target=subscriber, args=(ep, n, ours, ready, result))
+    ours = mode == "ours"
+    sub = ctx.Process(target=fifo_subscriber, args=(ep, n, ready, result)) if mode == "raw" else ctx.Process(
+        target=subscriber, args=(ep, n, ours, ready, result))
     sub.start()
     ready.wait(30)
     pub = ctx.Process(target=publisher, args=(ep, n, ours))
@@ -162,19 +195,24 @@ def main() -> None:
             s.bind(("127.0.0.1", 0))
             return s.getsockname()[1]
 
-    raw, ours = [], []
-    for _ in range(reps):  # interleaved, so drift in machine load hits both alike
-        raw.append(run(n, False, port()))
-        ours.append(run(n, True, port()))
-    r, o = float(np.median(raw)), float(np.median(ours))
+    raw, raw_cb, ours = [], [], []
+    for _ in range(reps):  # interleaved, so drift in machine load hits all three alike
+        raw.append(run(n, "raw", port()))
+        raw_cb.append(run(n, "raw_callback", port()))
+        ours.append(run(n, "ours", port()))
+    r, rc, o = float(np.median(raw)), float(np.median(raw_cb)), float(np.median(ours))
     size, enc, dec, dec_batch = codec_costs(1000 if args.quick else 5000)
     decode_bound = (1 / r) / (1 / r + dec_batch)
-    print(f"segment {size} bytes: raw zenoh {r:.0f} msg/s, our bus (encode + validate) {o:.0f} msg/s "
-          f"(ratio {o / r:.2f}); alone: encode {enc * 1e6:.1f} us, parse + validate {dec * 1e6:.1f} us "
-          f"({dec_batch * 1e6:.1f} us in batches of 16), so decoding alone would allow {decode_bound:.2f} of raw")
-    emit({"bench": "transport", "segment_bytes": size, "raw_msgs_per_s": r, "bus_msgs_per_s": o, "ratio": o / r,
-          "ratios": [b / a for a, b in zip(raw, ours, strict=True)], "encode_us": enc * 1e6, "decode_us": dec * 1e6,
-          "decode_batch_us": dec_batch * 1e6, "decode_bound_ratio": decode_bound, "segments": n, "repeats": reps})
+    print(f"segment {size} bytes: raw zenoh {r:.0f} msg/s (FIFO channel; {rc:.0f} through a callback and a queue), "
+          f"our bus (encode + validate) {o:.0f} msg/s (ratio {o / r:.2f}; {o / rc:.2f} of the callback raw); alone: "
+          f"encode {enc * 1e6:.1f} us, parse + validate {dec * 1e6:.1f} us ({dec_batch * 1e6:.1f} us in batches of "
+          f"16), so decoding alone would allow {decode_bound:.2f} of raw")
+    emit({"bench": "transport", "segment_bytes": size, "raw_msgs_per_s": r, "raw_callback_msgs_per_s": rc,
+          "bus_msgs_per_s": o, "ratio": o / r, "ratio_callback": o / rc,
+          "ratios": [b / a for a, b in zip(raw, ours, strict=True)],
+          "ratios_callback": [b / a for a, b in zip(raw_cb, ours, strict=True)], "encode_us": enc * 1e6,
+          "decode_us": dec * 1e6, "decode_batch_us": dec_batch * 1e6, "decode_bound_ratio": decode_bound,
+          "segments": n, "repeats": reps})
 
 
 if __name__ == "__main__":
