@@ -144,8 +144,8 @@ def test_a_variant_protocols_committed_runs_ran_with_its_settings(protocol, tren
     (a re-run with --protocol <variant> reads them back instead of training again), and not
     cpu-anchor-r4's. The frozen pull's oracle runs (the pull acts on the oracle's BC prior too) are
     checked the same way, and so are the demo-pairs runs (learn_cpu-anchor-r4-fp-dp/, seeds 0, 1, 3, 4)
-    the tapered ones (learn_cpu-anchor-r4-fp-dpt/, seeds 3, 4) and the pink-noise ones (-pink and
-    -pink-pess: 3 and 4, and 0, 1, 3, 4; -pink-pess's oracle on 3 and 4: the noise acts on every method)."""
+    the tapered ones (learn_cpu-anchor-r4-fp-dpt/, seeds 3, 4) and the pink-noise ones (-pink on seeds
+    3, 4; -pink-pess on 0, 1, 3, 4, and its oracle on 3, 4: the noise acts on every method)."""
     assert len(list((RUNS / f"learn_{protocol}").glob("trend_*"))) >= trend_seeds
     for folder in sorted((RUNS / f"learn_{protocol}").glob("*_button-press-v3_*")):
         method, seed = folder.name.split("_")[0], int(folder.name.rsplit("_s", 1)[1])
