@@ -168,8 +168,8 @@ def run(n: int, mode: str, port: int) -> float:
     ready, result = ctx.Event(), ctx.Queue()
     ep = f"tcp/127.0.0.1:{port}"
     ours = mode == "ours"
-    sub = ctx.Process(target=fifo_subscriber, args=(ep, n, ready, result)) if mode == "raw" else ctx.Process(
-        target=subscriber, args=(ep, n, ours, ready, result))
+    target, args = (fifo_subscriber, (ep, n)) if mode == "raw" else (subscriber, (ep, n, ours))
+    sub = ctx.Process(target=target, args=(*args, ready, result))
     sub.start()
     ready.wait(30)
     pub = ctx.Process(target=publisher, args=(ep, n, ours))

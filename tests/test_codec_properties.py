@@ -168,7 +168,7 @@ def _same(a, b) -> bool:
 def segment_batches(draw) -> tuple[list[bytes], int | None, int | None]:
     """A learner's drain: well-formed segments (several of one layout), some damaged, some carrying
     one NaN, an action out of range, a flag byte that is not 0 or 1, or finite values so large that
-    their sum overflows (the batch check's sum must not call them non-finite), in any order, and the
+    a sum over them overflows (a batch check must not call them non-finite), in any order, and the
     dims the receiver expects (or None)."""
     first = draw(segments())
     pool = [first] + draw(st.lists(segments(), max_size=3))
@@ -179,26 +179,22 @@ def segment_batches(draw) -> tuple[list[bytes], int | None, int | None]:
         kind = draw(st.sampled_from(["good", "good", "good", "mangled", "nan", "action", "flag", "huge"]))
         if kind == "mangled":
             payload = draw(mangled(payload))
-        elif kind == "flag":
+        elif kind != "good":  # one field of the parsed message damaged, the rest as sent
             m = parse(pb.Segment, payload)
-            flags = bytearray(m.steps.flags)
-            flags[draw(st.integers(0, len(flags) - 1))] = draw(st.integers(2, 255))
-            m.steps.flags = bytes(flags)
-            payload = m.SerializeToString()
-        elif kind == "huge":
-            m = parse(pb.Segment, payload)
-            a = np.frombuffer(m.steps.f32, np.float32).copy()
-            a[-seg.length:] = np.finfo(np.float32).max  # the rewards: finite, their sum is not
-            m.steps.f32 = a.tobytes()
-            payload = m.SerializeToString()
-        elif kind != "good":
-            m = parse(pb.Segment, payload)
-            a = np.frombuffer(m.steps.f32, np.float32).copy()
-            n_obs = (seg.length + 1) * seg.obs.shape[1]
-            at = draw(st.integers(0, a.size - 1)) if kind == "nan" else n_obs + draw(
-                st.integers(0, seg.actions.size - 1))
-            a[at] = math.nan if kind == "nan" else 1.5
-            m.steps.f32 = a.tobytes()
+            if kind == "flag":
+                flags = bytearray(m.steps.flags)
+                flags[draw(st.integers(0, len(flags) - 1))] = draw(st.integers(2, 255))
+                m.steps.flags = bytes(flags)
+            else:
+                a = np.frombuffer(m.steps.f32, np.float32).copy()
+                n_obs = (seg.length + 1) * seg.obs.shape[1]
+                if kind == "huge":
+                    a[-seg.length:] = np.finfo(np.float32).max  # the rewards: finite, their sum is not
+                else:
+                    at = draw(st.integers(0, a.size - 1)) if kind == "nan" else n_obs + draw(
+                        st.integers(0, seg.actions.size - 1))
+                    a[at] = math.nan if kind == "nan" else 1.5
+                m.steps.f32 = a.tobytes()
             payload = m.SerializeToString()
         out.append(payload)
     dims = draw(st.sampled_from([(None, None), (first.obs.shape[1], first.actions.shape[1])]))
