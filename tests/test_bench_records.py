@@ -136,7 +136,7 @@ def _protocol_sets(protocol: str, method: str, seed: int) -> list[str]:
 
 @pytest.mark.parametrize(("protocol", "trend_seeds"), [("cpu-anchor-r4-pess", 3), ("cpu-anchor-r4-fp", 3),
                                                        ("cpu-anchor-r4-fp-dp", 4), ("cpu-anchor-r4-fp-dpt", 2),
-                                                       ("cpu-anchor-r4-fp-pink", 2), ("cpu-anchor-r4-fp-pink-pess", 4)])
+                                                       ("cpu-anchor-r4-fp-pink", 2), ("cpu-anchor-r4-fp-pink-pess", 5)])
 def test_a_variant_protocols_committed_runs_ran_with_its_settings(protocol, trend_seeds):
     """The TREND seeds in learn_cpu-anchor-r4-pess/ and learn_cpu-anchor-r4-fp/ were started as
     cpu-anchor-r4 runs with --set sac.reward_pessimism=1.0 or --set bc.frozen_prior_weight=0.02
@@ -145,7 +145,7 @@ def test_a_variant_protocols_committed_runs_ran_with_its_settings(protocol, tren
     cpu-anchor-r4's. The frozen pull's oracle runs (the pull acts on the oracle's BC prior too) are
     checked the same way, and so are the demo-pairs runs (learn_cpu-anchor-r4-fp-dp/, seeds 0, 1, 3, 4)
     the tapered ones (learn_cpu-anchor-r4-fp-dpt/, seeds 3, 4) and the pink-noise ones (-pink on seeds
-    3, 4; -pink-pess on 0, 1, 3, 4, and its oracle on 3, 4: the noise acts on every method)."""
+    3, 4; -pink-pess on 0-4, and its oracle on 3, 4: the noise acts on every method)."""
     assert len(list((RUNS / f"learn_{protocol}").glob("trend_*"))) >= trend_seeds
     for folder in sorted((RUNS / f"learn_{protocol}").glob("*_button-press-v3_*")):
         method, seed = folder.name.split("_")[0], int(folder.name.rsplit("_s", 1)[1])
