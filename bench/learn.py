@@ -367,6 +367,8 @@ def summarise(run: dict, budgets: list[int]) -> dict:
             "labels": int(rounds[-1]["labels_total"]) if rounds else 0,
             "env_steps": int(trains[-1]["env_steps"]) if trains else (int(steps[-1]) if len(steps) else 0),
             "reward_true_pair_acc_last": rounds[-1].get("reward_true_pair_acc") if rounds else None,
+            # [env steps, labels trained on so far] after each reward round: labels by checkpoint
+            "label_schedule": [[int(r["env_steps"]), int(r["labels_total"])] for r in rounds],
             "config": migrate_stored(data["config"]), "provenance": data["provenance"]}  # what it ran with
 
 
@@ -438,9 +440,38 @@ def build_report(rows: list[dict], protocol: str, proto: dict) -> dict:
                "trend_over_oracle": trend / oracle if trend is not None and oracle else None,
                "clean_ratio_trend": per_m.get("trend", {}).get("clean_ratio_mean"),
                "steps": proto["steps"], "labels": per_m.get("trend", {}).get("labels"),
-               "oracle_budget": oracle_budget(rows, task0)}
+               "oracle_budget": oracle_budget(rows, task0),
+               "label_efficiency": {m: eff for m in ("trend", "pebble", "rime", "self")
+                                    if (eff := label_efficiency(rows, task0, m)) is not None}}
     return {"bench": "learn", "protocol": protocol, "final_episodes": proto["final_episodes"], "summary": summary,
             "table": table, "paired": comparisons, "runs": rows}
+
+
+def labels_by(schedule: list[list[int]], steps: int) -> int:
+    """Labels a run had trained on by ``steps`` env steps (its rounds' [env steps, labels] rows)."""
+    return max([n for s, n in schedule if s <= steps], default=0)
+
+
+def label_efficiency(rows: list[dict], task: str, method: str, eps: float = 0.4, gain: float = 0.2) -> dict | None:
+    """What a method's labels bought over its seed's BC policy (the scripted labeller is free, so the
+    budget is a choice; this is its price): success points over BC per 1,000 labels at the end
+    (mean, SE, seeds), and per seed the labels trained on by the first re-evaluated checkpoint at
+    least ``gain`` above BC (None: never reached; needs --checkpoint-curve)."""
+    sel = [r for r in rows if r["task"] == task and r["eps"] == eps]
+    bc = {r["seed"]: r.get("final_reeval") for r in sel if r["method"] == "bc"}
+    runs = [r for r in sel if r["method"] == method and r.get("final_reeval") is not None
+            and bc.get(r["seed"]) is not None and r.get("labels")]
+    if not runs:
+        return None
+    per_k = np.array([100 * (r["final_reeval"] - bc[r["seed"]]) / (r["labels"] / 1000) for r in runs])
+    to_gain = {}
+    for r in runs:
+        if r.get("reeval_curve") and r.get("label_schedule") is not None:
+            hit = [s for s, v in sorted(r["reeval_curve"]) if v >= bc[r["seed"]] + gain - 1e-9]
+            to_gain[str(r["seed"])] = labels_by(r["label_schedule"], hit[0]) if hit else None
+    se = float(per_k.std(ddof=1) / np.sqrt(len(per_k))) if len(per_k) > 1 else None
+    return {"points_over_bc_per_1k_labels": {"mean": float(per_k.mean()), "se": se, "seeds": [r["seed"] for r in runs]},
+            f"labels_to_bc_plus_{round(100 * gain)}": to_gain}
 
 
 def oracle_budget(rows: list[dict], task: str, goal: float = 0.9) -> dict | None:
@@ -481,7 +512,24 @@ def markdown_table(report: dict) -> str:
                 wall = "—" if v["wall_s_mean"] is None else f"{v['wall_s_mean'] / 60:.0f} min"
                 lines.append(f"| {names.get(m, m)} | {e} | {len(v['seeds'])} | {spread} | {per_seed}% | "
                              f"{_pct(v['auc_mean'])} | {clean} | {v['labels']:.0f} | {v['env_steps']:.0f} | {wall} |")
+    eff = report["summary"].get("label_efficiency") or {}
+    if eff:
+        lines.append("")
+        lines.append("Label efficiency (`summary.label_efficiency`): " + "; ".join(
+            _efficiency_line(names.get(m, m), v) for m, v in eff.items()) + ".")
     return "\n".join(lines)
+
+
+def _efficiency_line(name: str, v: dict) -> str:
+    k = v["points_over_bc_per_1k_labels"]
+    se = "" if k["se"] is None else f" ± {k['se']:.1f}"
+    n = len(k["seeds"])
+    text = f"{name} {k['mean']:+.1f}{se} points over BC per 1,000 labels ({n} seed{'s' if n > 1 else ''})"
+    to = v.get("labels_to_bc_plus_20") or {}
+    if to:
+        text += ", labels by its first checkpoint 20 points above BC: " + " / ".join(
+            "never" if n is None else f"{n:,}" for n in to.values()) + f" (seeds {', '.join(to)})"
+    return text
 
 
 def readme_marks(protocol: str) -> tuple[str, str]:

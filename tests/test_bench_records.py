@@ -152,3 +152,35 @@ def test_a_variant_protocols_committed_runs_ran_with_its_settings(protocol, tren
         recorded = learn.recorded_config(json.loads((folder / "bench_run.json").read_text()))
         assert recorded == _want(_protocol_sets(protocol, method, seed))
         assert recorded != _want(_protocol_sets("cpu-anchor-r4", method, seed))
+
+
+def test_label_efficiency_counts_points_over_each_seeds_bc_and_the_labels_by_the_first_checkpoint_20_above():
+    """The report's price of the labels: (final - that seed's BC) per 1,000 labels, and the labels
+    trained on by the first re-evaluated checkpoint at least 20 points above that seed's BC."""
+    def run(method, seed, final, labels=0, curve=None, schedule=None):
+        return {"method": method, "task": "t", "eps": 0.4, "seed": seed, "final_reeval": final, "labels": labels,
+                "reeval_curve": curve, "label_schedule": schedule}
+
+    schedule = [[5000, 100], [7500, 200], [10000, 300], [20000, 700], [30000, 1100]]
+    rows = [run("bc", 0, 0.50), run("bc", 1, 0.60),
+            run("trend", 0, 0.80, 1000, [[10000, 0.55], [20000, 0.70], [30000, 0.80]], schedule),
+            run("trend", 1, 0.70, 2000, [[10000, 0.79], [20000, 0.61]], schedule),
+            run("trend", 2, 0.90, 1000)]  # no BC run for seed 2: left out
+    eff = learn.label_efficiency(rows, "t", "trend")
+    k = eff["points_over_bc_per_1k_labels"]
+    assert k["seeds"] == [0, 1] and k["mean"] == pytest.approx((30 / 1 + 10 / 2) / 2)
+    assert k["se"] == pytest.approx(abs(30 - 5) / 2)  # two seeds: std (ddof 1) / sqrt 2
+    # seed 0 first reaches 0.70 (BC + 20) at 20k, by when it had 700 labels; seed 1 never reaches 0.80
+    assert eff["labels_to_bc_plus_20"] == {"0": 700, "1": None}
+    assert learn.label_efficiency(rows, "t", "pebble") is None
+    assert learn.labels_by(schedule, 4999) == 0
+
+
+def test_the_committed_pink_pess_report_holds_trends_label_efficiency(tmp_path):
+    report = _report(tmp_path, "cpu-anchor-r4-fp-pink-pess", "--with-runs", str(RUNS / "learn_cpu-anchor"),
+                     "--with-methods", "bc")
+    eff = report["summary"]["label_efficiency"]["trend"]
+    assert eff["points_over_bc_per_1k_labels"]["seeds"] == [0, 1, 2, 3, 4]
+    # +18 points over BC on 3,800 labels
+    assert eff["points_over_bc_per_1k_labels"]["mean"] == pytest.approx(18 / 3.8)
+    assert set(eff["labels_to_bc_plus_20"]) == {"0", "1", "2", "3", "4"}
