@@ -184,3 +184,22 @@ def test_the_committed_pink_pess_report_holds_trends_label_efficiency(tmp_path):
     # +18 points over BC on 3,800 labels
     assert eff["points_over_bc_per_1k_labels"]["mean"] == pytest.approx(18 / 3.8)
     assert set(eff["labels_to_bc_plus_20"]) == {"0", "1", "2", "3", "4"}
+
+
+def _flat(d: dict, pre: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{pre}{k}.") if isinstance(v, dict) else {f"{pre}{k}": v})
+    return out
+
+
+def test_the_quickstart_runs_the_best_cpu_protocols_trend_settings():
+    """configs/quickstart.toml is the protocol whose five seeds the README reports
+    (cpu-anchor-r4-fp-pink-pess), apart from what a user's machine and `trend up` change: the
+    precision (bf16 where the CPU has it), reward rounds in the background, and fewer checkpoints."""
+    quick = _flat(learn.resolved_config(ROOT / "configs" / "quickstart.toml", [], 100_000))
+    proto = _flat(_want(_protocol_sets("cpu-anchor-r4-fp-pink-pess", "trend", 0)))
+    differ = {k for k in set(quick) | set(proto) if quick.get(k) != proto.get(k)}
+    assert differ <= {"reward.bf16", "sac.bf16", "learner.reward_training", "train.checkpoint_every",
+                      "train.checkpoint_keep", "run"}, sorted(differ)
+    assert quick["sac.noise_beta"] == 1 and quick["sac.reward_pessimism"] == 1.0
