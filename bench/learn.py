@@ -357,8 +357,9 @@ def summarise(run: dict, budgets: list[int]) -> dict:
         auc = run.get("final_reeval", float(succ[0]) if len(succ) else None)
     clean = [c for _, c in data["clean"]]
     clean_le = [c for _, c in data["clean_last_epoch"]]
-    rounds = [r for r in _metrics(Path(run["run_dir"])) if r.get("kind") == "reward"]
-    trains = [r for r in _metrics(Path(run["run_dir"])) if r.get("kind") == "train"]
+    metrics = _metrics(Path(run["run_dir"]))
+    rounds = [r for r in metrics if r.get("kind") == "reward"]
+    trains = [r for r in metrics if r.get("kind") == "train"]
     return {**{k: v for k, v in run.items() if k != "args"},
             "final_success": float(succ[-1]) if len(succ) else None, "success_at": at, "auc": auc,
             "clean_ratio": _mean(clean), "clean_ratio_last": float(clean[-1]) if clean else None,
@@ -452,11 +453,11 @@ def labels_by(schedule: list[list[int]], steps: int) -> int:
     return max([n for s, n in schedule if s <= steps], default=0)
 
 
-def label_efficiency(rows: list[dict], task: str, method: str, eps: float = 0.4, gain: float = 0.2) -> dict | None:
+def label_efficiency(rows: list[dict], task: str, method: str, eps: float = 0.4) -> dict | None:
     """What a method's labels bought over its seed's BC policy (the scripted labeller is free, so the
     budget is a choice; this is its price): success points over BC per 1,000 labels at the end
     (mean, SE, seeds), and per seed the labels trained on by the first re-evaluated checkpoint at
-    least ``gain`` above BC (None: never reached; needs --checkpoint-curve)."""
+    least 20 points above BC (None: never reached; needs --checkpoint-curve)."""
     sel = [r for r in rows if r["task"] == task and r["eps"] == eps]
     bc = {r["seed"]: r.get("final_reeval") for r in sel if r["method"] == "bc"}
     runs = [r for r in sel if r["method"] == method and r.get("final_reeval") is not None
@@ -467,11 +468,11 @@ def label_efficiency(rows: list[dict], task: str, method: str, eps: float = 0.4,
     to_gain = {}
     for r in runs:
         if r.get("reeval_curve") and r.get("label_schedule") is not None:
-            hit = [s for s, v in sorted(r["reeval_curve"]) if v >= bc[r["seed"]] + gain - 1e-9]
+            hit = [s for s, v in sorted(r["reeval_curve"]) if v >= bc[r["seed"]] + 0.2 - 1e-9]
             to_gain[str(r["seed"])] = labels_by(r["label_schedule"], hit[0]) if hit else None
     se = float(per_k.std(ddof=1) / np.sqrt(len(per_k))) if len(per_k) > 1 else None
     return {"points_over_bc_per_1k_labels": {"mean": float(per_k.mean()), "se": se, "seeds": [r["seed"] for r in runs]},
-            f"labels_to_bc_plus_{round(100 * gain)}": to_gain}
+            "labels_to_bc_plus_20": to_gain}
 
 
 def oracle_budget(rows: list[dict], task: str, goal: float = 0.9) -> dict | None:
@@ -523,9 +524,9 @@ def markdown_table(report: dict) -> str:
 def _efficiency_line(name: str, v: dict) -> str:
     k = v["points_over_bc_per_1k_labels"]
     se = "" if k["se"] is None else f" ± {k['se']:.1f}"
-    n = len(k["seeds"])
-    text = f"{name} {k['mean']:+.1f}{se} points over BC per 1,000 labels ({n} seed{'s' if n > 1 else ''})"
-    to = v.get("labels_to_bc_plus_20") or {}
+    seeds = len(k["seeds"])
+    text = f"{name} {k['mean']:+.1f}{se} points over BC per 1,000 labels ({seeds} seed{'s' if seeds > 1 else ''})"
+    to = v["labels_to_bc_plus_20"]
     if to:
         text += ", labels by its first checkpoint 20 points above BC: " + " / ".join(
             "never" if n is None else f"{n:,}" for n in to.values()) + f" (seeds {', '.join(to)})"
