@@ -3,7 +3,9 @@ ensemble epoch (PEBBLE: every model on every pair of its own minibatches, no sel
 
 Same data (Hammer-sized pairs: 2 x 50 steps of obs 39 + action 4), same models (3 x 3x256),
 same seeds. Ours uses the default peer losses ("cached": each model's prediction from its own
-last pass over a pair); "fresh" (peers run on every minibatch) is reported too.
+last pass over a pair); "fresh" (peers run on every minibatch) is reported too, and so is
+`reward.backprop_selected_only` (gradients through the selected pairs only; ``ratio_selected_only``
+= its epoch over the default tri epoch).
 
 Also the round's query scoring: disagreement over the candidate pairs (10 per query) from a full
 pool (100 episodes x 10 segments), with the ensemble run once per distinct segment (ours) against
@@ -29,8 +31,8 @@ from trend_core.segments import Segment
 
 
 def epoch_time(data: PreferenceDataset, epochs: int, method: str, peer_losses: str = "cached",
-               bf16: bool = False) -> float:
-    rc = RewardConfig(early_stop_acc=1.0, bf16=bf16)
+               bf16: bool = False, selected_only: bool = False) -> float:
+    rc = RewardConfig(early_stop_acc=1.0, bf16=bf16, backprop_selected_only=selected_only)
     ens = RewardEnsemble(39, 4, 3, rc.hidden, rc.layers, seed=0)
     sel = SelectionConfig(method=method, peer_losses=peer_losses)
     tr = RewardTrainer(ens, rc, sel, torch.device("cpu"), seed=0)
@@ -88,14 +90,17 @@ def main() -> None:
     plain = epoch_time(data, epochs, method="none", bf16=args.bf16)
     tri = epoch_time(data, epochs, method="tri", bf16=args.bf16)
     fresh = epoch_time(data, epochs, method="tri", peer_losses="fresh", bf16=args.bf16)
+    sel_only = epoch_time(data, epochs, method="tri", bf16=args.bf16, selected_only=True)
     print(f"epoch over {pairs} pairs: plain ensemble {plain:.2f}s | tri (cached peers) {tri:.2f}s | "
-          f"tri (fresh peers) {fresh:.2f}s")
+          f"tri (fresh peers) {fresh:.2f}s | tri, backprop through the selected pairs only {sel_only:.2f}s "
+          f"({sel_only / tri:.2f}x tri)")
     candidates = 300 if args.quick else 1000
     q_base, q_ours, q_diff = query_scoring_times(candidates, 1 if args.quick else 3)
     print(f"query scoring, {candidates} candidate pairs: per pair {q_base:.2f}s | per segment {q_ours:.2f}s "
           f"(scores differ by at most {q_diff:.1e})")
     emit({"bench": "reward", "pairs": pairs, "plain_epoch_s": plain, "tri_epoch_s": tri, "tri_fresh_epoch_s": fresh,
           "ratio": tri / plain, "ratio_fresh": fresh / plain, "bf16": args.bf16,
+          "tri_selected_only_epoch_s": sel_only, "ratio_selected_only": sel_only / tri,
           "query_candidates": candidates, "query_per_pair_s": q_base, "query_per_segment_s": q_ours,
           "query_scoring_ratio": q_ours / q_base, "query_scores_max_diff": q_diff})
 

@@ -42,6 +42,7 @@ from trend_core.config import RewardConfig, SelectionConfig
 from trend_core.reward import RewardEnsemble
 from trend_core.reward_training import PreferenceDataset, RewardTrainer
 pairs, epochs, bf16 = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3] == "1"
+extra = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {}  # reward options only the newer tree has
 rng = np.random.default_rng(0)
 obs = rng.standard_normal((pairs, 2, 50, 39)).astype(np.float32)
 act = rng.uniform(-1, 1, (pairs, 2, 50, 4)).astype(np.float32)
@@ -50,7 +51,7 @@ truth = ((obs[:, 1] @ w).sum(1) > (obs[:, 0] @ w).sum(1)).astype(np.float32)
 y = np.where(rng.random(pairs) < 0.4, 1 - truth, truth).astype(np.float32)  # eps = 0.4
 data = PreferenceDataset(39, 4, 50, pairs)
 data.add(obs, act, y, truth)
-rc = RewardConfig(epochs=epochs, early_stop_acc=1.0, bf16=bf16)
+rc = RewardConfig(epochs=epochs, early_stop_acc=1.0, bf16=bf16, **extra)
 tr = RewardTrainer(RewardEnsemble(39, 4, 3, 256, 3, seed=0), rc, SelectionConfig(method="tri"), torch.device("cpu"))
 tr.train_epoch(data, 0)  # warm-up: allocator, caches
 t = time.perf_counter()
@@ -159,6 +160,9 @@ def main() -> None:
     p.add_argument("--updates", type=int, default=300)
     p.add_argument("--steps", type=int, default=15_000, help="env steps of the `trend train` stretch")
     p.add_argument("--only", nargs="*", default=["reward", "update", "train"])
+    p.add_argument("--reward-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a reward.* option (JSON value) for this tree's reward round only, e.g. "
+                        "backprop_selected_only=true")
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                    help="auto: bf16 where this CPU computes it in hardware, else fp32")
     args = p.parse_args()
@@ -172,9 +176,11 @@ def main() -> None:
     out: dict[str, object] = {"bench": "vs_commit", "base": args.base, "head": subprocess.check_output(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True).strip(), "repeats": args.repeats}
     if "reward" in args.only:
+        extra = {k: json.loads(v) for k, v in (o.split("=", 1) for o in args.reward_option)}
         res = alternate(args.repeats, lambda s: probe(trees[s], PROBE_REWARD, str(args.labels), str(args.epochs),
-                                                      flag)["s"])
-        out["reward_round"] = {"labels": args.labels, "epochs": args.epochs, "bf16": bf16, **summary(res)}
+                                                      flag, json.dumps(extra if s == "new" else {}))["s"])
+        out["reward_round"] = {"labels": args.labels, "epochs": args.epochs, "bf16": bf16,
+                               "new_reward_options": extra, **summary(res)}
         print(f"reward round ({args.labels} labels, {args.epochs} epochs): old {np.median(res['old']):.1f}s new "
               f"{np.median(res['new']):.1f}s -> {out['reward_round']['ratio']:.2f}x the time")
     if "update" in args.only:

@@ -70,6 +70,13 @@ class RewardConfig(_Section):
     # torch.compile the ensemble's training forward pass (trend_core/kernels.py; eager where it
     # cannot compile). Same results up to the last bits; ~0.7x the epoch time on a 2-core CPU.
     compile: bool = True
+    # Speed (off: the published runs' bits): select each model's pairs before its forward pass and
+    # backpropagate through the selected pairs only; the rest get a forward without gradients (it
+    # refreshes the peers' cache). The same gradient for the same selection; the selection reads the
+    # peers' cache as their previous steps left it (not refreshed by this step's forward), so the bits
+    # differ. ~0.75x a round's arithmetic at keep-rate 0.6. Needs selection.method = "tri" without
+    # selection.keep_rate_auto (a selector that does not read model k's outputs to pick its pairs).
+    backprop_selected_only: bool = False
     # Beyond the paper: start every round from freshly initialised models (new seeds per round) and
     # train on all labels so far. Models carried across rounds select the pairs that agree with what
     # they already learned; fresh ones (with selection.keep_rate_warmup_epochs) judge each round anew.
@@ -356,6 +363,13 @@ class TrendConfig(_Section):
         if self.bc.frozen_prior_weight > 0 and self.bc.prior_anchor != "averaged":
             raise ValueError("bc.frozen_prior_weight > 0 needs bc.prior_anchor = 'averaged' (with the 'bc' "
                              "anchor the prior term already pulls towards the frozen BC policy)")
+        return self
+
+    @model_validator(mode="after")
+    def _selected_only_needs_tri(self) -> TrendConfig:
+        if self.reward.backprop_selected_only and (self.selection.method != "tri" or self.selection.keep_rate_auto):
+            raise ValueError("reward.backprop_selected_only needs selection.method = 'tri' without "
+                             "selection.keep_rate_auto (the selection must not read model k's own outputs)")
         return self
 
     @model_validator(mode="after")

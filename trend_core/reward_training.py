@@ -117,6 +117,12 @@ class RewardTrainer:
         # One Adam over the batched weights: Adam is elementwise, so this is K per-model Adams.
         self.opt = adam(ensemble.parameters(), cfg.lr)
         self._forward_each = MaybeCompiled(ensemble.forward_each, cfg.compile, self._probe_inputs)
+        self.selected_only = cfg.backprop_selected_only
+        if self.selected_only and self.selector.reads_own_outputs():
+            raise ValueError(f"reward.backprop_selected_only needs a selector that picks model k's pairs "
+                             f"without model k's own outputs (selection.method = 'tri' without keep_rate_auto); "
+                             f"got selection.method = {selection.method!r}"
+                             + (" with keep_rate_auto" if selection.keep_rate_auto else ""))
         self.rounds = 0
         self.seed = seed
         self.rng = np.random.default_rng(seed)
@@ -239,6 +245,45 @@ class RewardTrainer:
         seen[:, :have] = self._seen
         self._cache, self._seen = grown, seen
 
+    def _select_for(self, k: int, data: PreferenceDataset | LabelPrefix, idx: np.ndarray, idx_t: torch.Tensor,
+                    obs_k: torch.Tensor | None, act_k: torch.Tensor | None, y: torch.Tensor,
+                    own_p: torch.Tensor | None, epoch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Model k's keep-mask and targets on its minibatch idx[k]. Peers' predictions come from the
+        cache where every pair has one (selection.peer_losses = "cached"), else from a no-grad forward
+        on obs_k/act_k (None: gathered here). own_p: model k's own predictions (None where the
+        selector does not read them: reward.backprop_selected_only)."""
+        k_models, dev = len(self.ensemble), self.device
+        needed = self.selector.inputs_for(k, k_models) - {k}
+        # Row i: model i's P[sigma_1 > sigma_0] on model k's minibatch. Models the selector does not
+        # look at keep a placeholder (never read): model k's own values, or 1/2 where those come later.
+        fill = own_p if own_p is not None else torch.full((len(y),), 0.5, device=dev)
+        probs = fill.unsqueeze(0).repeat(k_models, 1)
+        for i in needed:
+            if self.selection.peer_losses == "cached" and self._seen[i, idx[k]].all():
+                probs[i] = self._cache[i, idx_t[k]]
+            else:
+                if obs_k is None:
+                    obs_k = torch.as_tensor(data.obs[idx[k]], device=dev)
+                    act_k = torch.as_tensor(data.act[idx[k]], device=dev)
+                with torch.no_grad(), self._autocast():
+                    probs[i] = prob_second_preferred(
+                        segment_returns(self.ensemble.members[i], obs_k, act_k).float())
+        losses = binary_preference_loss(probs, y)
+        trusted = data.demo[idx[k]]
+        if not trusted.any():
+            sel = self.selector.select(losses, probs, y, epoch, idx_t[k] % k_models)
+            return sel.mask[k], sel.target[k]
+        # Demo pairs (reward.demo_pairs) are trusted: always trained on, towards their own label, and
+        # outside the selector, whose keep-rate and statistics see only the labeller's pairs.
+        judged = torch.as_tensor(~trusted, device=dev)
+        mask = torch.as_tensor(trusted, device=dev)
+        target = y.clone()
+        if not trusted.all():
+            sel = self.selector.select(losses[:, judged], probs[:, judged], y[judged], epoch,
+                                       (idx_t[k] % k_models)[judged])
+            mask[judged], target[judged] = sel.mask[k], sel.target[k]
+        return mask, target
+
     def train_epoch(self, data: PreferenceDataset | LabelPrefix, epoch: int, start: int = 0) -> dict[str, float]:
         """One pass over pairs ``start``..len(data) (indices stay global: the peer cache is per pair)."""
         n, bs, k_models = len(data), self.cfg.batch_size, len(self.ensemble)
@@ -247,66 +292,14 @@ class RewardTrainer:
             return {"acc": 0.0, "acc_selected": 0.0, "loss": 0.0, "selected_frac": 0.0, "clean_ratio": float("nan")}
         # (K, n - start): each model its own order
         perms = np.stack([start + self.rng.permutation(n - start) for _ in range(k_models)])
-        rows = np.arange(k_models)[:, None]
-        dev = self.device
         # loss, correct, total, sel_correct, sel_total, kept, clean, known: summed over the epoch
-        sums = torch.zeros(8, device=dev)
+        sums = torch.zeros(8, device=self.device)
         slots = 0
+        step = self._minibatch_selected if self.selected_only else self._minibatch
         for first in range(0, n - start, bs):
             idx = perms[:, first:first + bs]  # (K, b): model k's minibatch is row k
-            obs = torch.as_tensor(data.obs[idx], device=dev)
-            act = torch.as_tensor(data.act[idx], device=dev)
-            y_all = torch.as_tensor(data.y[idx], device=dev)
-            y_true = torch.as_tensor(data.y_true[idx], device=dev)  # NaN where the truth is unknown
-            idx_t = torch.as_tensor(idx, device=dev)
-            with self._autocast():
-                own_all = self._forward_each(obs, act).sum(-1).float()  # (K, b, 2) segment returns
-            own_p_all = prob_second_preferred(own_all.detach())
-            self._cache[torch.as_tensor(rows, device=dev), idx_t] = own_p_all
-            self._seen[rows, idx] = True
-            total_loss = own_all.new_zeros(())
-            for k in range(k_models):
-                own, y = own_all[k], y_all[k]
-                needed = self.selector.inputs_for(k, k_models) - {k}
-                # Row i: model i's P[sigma_1 > sigma_0] on model k's minibatch. Models the selector
-                # does not look at keep model k's values as a placeholder (never read).
-                probs = own_p_all[k].unsqueeze(0).repeat(k_models, 1)
-                for i in needed:
-                    if self.selection.peer_losses == "cached" and self._seen[i, idx[k]].all():
-                        probs[i] = self._cache[i, idx_t[k]]
-                    else:
-                        with torch.no_grad(), self._autocast():
-                            probs[i] = prob_second_preferred(
-                                segment_returns(self.ensemble.members[i], obs[k], act[k]).float())
-                losses = binary_preference_loss(probs, y)
-                trusted = data.demo[idx[k]]
-                if not trusted.any():
-                    sel = self.selector.select(losses, probs, y, epoch, idx_t[k] % k_models)
-                    mask, target = sel.mask[k], sel.target[k]
-                else:
-                    # Demo pairs (reward.demo_pairs) are trusted: always trained on, towards their own
-                    # label, and outside the selector, whose keep-rate and statistics see only the
-                    # labeller's pairs.
-                    judged = torch.as_tensor(~trusted, device=dev)
-                    mask = torch.as_tensor(trusted, device=dev)
-                    target = y.clone()
-                    if not trusted.all():
-                        sel = self.selector.select(losses[:, judged], probs[:, judged], y[judged], epoch,
-                                                   (idx_t[k] % k_models)[judged])
-                        mask[judged], target[judged] = sel.mask[k], sel.target[k]
-                loss_k = (preference_loss(own, target) * mask).sum() / mask.sum().clamp(min=1)
-                total_loss = total_loss + loss_k
-
-                own_d = own.detach()
-                pred = (own_d[:, 1] > own_d[:, 0]).float()
-                decided = y != 0.5
-                sel_decided = mask & (target != 0.5)
-                known = mask & ~torch.isnan(y_true[k])
-                sums += torch.stack([
-                    loss_k.detach() * len(y), ((pred == y) & decided).sum(), decided.sum(),
-                    ((pred == target) & sel_decided).sum(), sel_decided.sum(), mask.sum(),
-                    ((target == y_true[k]) & known).sum(), known.sum()]).float()
-                slots += len(y)
+            total_loss = step(data, idx, epoch, sums)
+            slots += idx.size
             self.opt.zero_grad(set_to_none=True)
             total_loss.backward()
             self.opt.step()
@@ -318,6 +311,86 @@ class RewardTrainer:
             "selected_frac": kept / max(slots, 1),
             "clean_ratio": clean / known if known else float("nan"),
         }
+
+    def _minibatch(self, data: PreferenceDataset | LabelPrefix, idx: np.ndarray, epoch: int,
+                   sums: torch.Tensor) -> torch.Tensor:
+        """One step's summed loss: one batched forward with gradients over all K minibatches, then
+        the K selections (peers' predictions from the cache this forward has just refreshed)."""
+        k_models, dev = len(self.ensemble), self.device
+        rows = np.arange(k_models)[:, None]
+        obs = torch.as_tensor(data.obs[idx], device=dev)
+        act = torch.as_tensor(data.act[idx], device=dev)
+        y_all = torch.as_tensor(data.y[idx], device=dev)
+        y_true = torch.as_tensor(data.y_true[idx], device=dev)  # NaN where the truth is unknown
+        idx_t = torch.as_tensor(idx, device=dev)
+        with self._autocast():
+            own_all = self._forward_each(obs, act).sum(-1).float()  # (K, b, 2) segment returns
+        own_p_all = prob_second_preferred(own_all.detach())
+        self._cache[torch.as_tensor(rows, device=dev), idx_t] = own_p_all
+        self._seen[rows, idx] = True
+        total_loss = own_all.new_zeros(())
+        for k in range(k_models):
+            own, y = own_all[k], y_all[k]
+            mask, target = self._select_for(k, data, idx, idx_t, obs[k], act[k], y, own_p_all[k], epoch)
+            loss_k = (preference_loss(own, target) * mask).sum() / mask.sum().clamp(min=1)
+            total_loss = total_loss + loss_k
+            self._tally(sums, own.detach(), y, mask, target, y_true[k], loss_k)
+        return total_loss
+
+    def _minibatch_selected(self, data: PreferenceDataset | LabelPrefix, idx: np.ndarray, epoch: int,
+                            sums: torch.Tensor) -> torch.Tensor:
+        """reward.backprop_selected_only: the K selections first (peers' predictions from the cache as
+        their last passes left it), then one batched forward with gradients over only the selected
+        pairs and one without over the rest. The unselected pairs add nothing to a model's loss, so
+        the gradient is the same one; their no-grad forward still refreshes the cache and the
+        statistics. With the paper's keep-rate 0.6 that is ~0.75x the arithmetic of a step."""
+        k_models, dev = len(self.ensemble), self.device
+        rows = np.arange(k_models)[:, None]
+        idx_t = torch.as_tensor(idx, device=dev)
+        y_all = torch.as_tensor(data.y[idx], device=dev)
+        picks = [self._select_for(k, data, idx, idx_t, None, None, y_all[k], None, epoch) for k in range(k_models)]
+        mask = torch.stack([m for m, _ in picks])
+        # Each row reordered with its selected pairs first: columns :m hold every model's selected
+        # pairs (and, where a model kept fewer than m, a few of its unselected ones, masked out).
+        order = torch.argsort((~mask).to(torch.uint8), dim=1, stable=True)
+        m = max(1, int(mask.sum(1).max()))
+        idx_s = idx[rows, order.cpu().numpy()]
+        mask = mask.gather(1, order)
+        target = torch.stack([t for _, t in picks]).gather(1, order)
+        y_all = y_all.gather(1, order)
+        y_true = torch.as_tensor(data.y_true[idx_s], device=dev)
+        obs = torch.as_tensor(data.obs[idx_s], device=dev)
+        act = torch.as_tensor(data.act[idx_s], device=dev)
+        with self._autocast():
+            own_sel = self._forward_each(obs[:, :m], act[:, :m]).sum(-1).float()  # (K, m, 2)
+        own_d = own_sel.detach()
+        if m < idx.shape[1]:
+            with torch.no_grad(), self._autocast():
+                rest = self._forward_each(obs[:, m:], act[:, m:]).sum(-1).float()
+            own_d = torch.cat([own_d, rest], dim=1)
+        self._cache[torch.as_tensor(rows, device=dev), torch.as_tensor(idx_s, device=dev)] = \
+            prob_second_preferred(own_d)
+        self._seen[rows, idx_s] = True
+        total_loss = own_sel.new_zeros(())
+        for k in range(k_models):
+            loss_k = ((preference_loss(own_sel[k], target[k, :m]) * mask[k, :m]).sum()
+                      / mask[k].sum().clamp(min=1))
+            total_loss = total_loss + loss_k
+            self._tally(sums, own_d[k], y_all[k], mask[k], target[k], y_true[k], loss_k)
+        return total_loss
+
+    @staticmethod
+    def _tally(sums: torch.Tensor, own_d: torch.Tensor, y: torch.Tensor, mask: torch.Tensor,
+               target: torch.Tensor, y_true: torch.Tensor, loss_k: torch.Tensor) -> None:
+        """Adds one model's minibatch to the epoch's sums (on the device: no sync per step)."""
+        pred = (own_d[:, 1] > own_d[:, 0]).float()
+        decided = y != 0.5
+        sel_decided = mask & (target != 0.5)
+        known = mask & ~torch.isnan(y_true)
+        sums += torch.stack([
+            loss_k.detach() * len(y), ((pred == y) & decided).sum(), decided.sum(),
+            ((pred == target) & sel_decided).sum(), sel_decided.sum(), mask.sum(),
+            ((target == y_true) & known).sum(), known.sum()]).float()
 
     @torch.no_grad()
     def accuracy(self, obs: np.ndarray, act: np.ndarray, y: np.ndarray) -> float:

@@ -42,6 +42,10 @@ class Selector(Protocol):
     def inputs_for(self, k: int, num_models: int) -> set[int]:
         """Which models' outputs the selection for model k looks at (saves forward passes)."""
 
+    def reads_own_outputs(self) -> bool:
+        """Whether model k's selection reads model k's own outputs (if not, the trainer may select
+        before model k's forward pass and backpropagate through the selected pairs only)."""
+
     def select(self, losses: torch.Tensor, probs: torch.Tensor, y: torch.Tensor, epoch: int,
                fold: torch.Tensor | None = None) -> Selection:
         """losses, probs: (K, N) per-model loss and P[sigma_1 > sigma_0]; y: (N,) labels; epoch: the
@@ -63,6 +67,9 @@ class Stateless:
 
     def end_epoch(self) -> None:
         pass
+
+    def reads_own_outputs(self) -> bool:
+        return True
 
     def state_dict(self) -> dict[str, Any]:
         return {}

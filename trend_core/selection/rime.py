@@ -46,6 +46,9 @@ class Rime:
             self.kl_var = 0.9 * self.kl_var + 0.1 * (float(kt.var()) if kt.numel() > 1 else 0.0)
         self._epoch_kl = []
 
+    def reads_own_outputs(self) -> bool:
+        return True  # the ensemble-mean KL includes model k
+
     def inputs_for(self, k: int, num_models: int) -> set[int]:
         return set(range(num_models))
 

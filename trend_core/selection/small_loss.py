@@ -59,6 +59,11 @@ class SelfTeaching(SmallLoss):
 
 @register("tri")
 class TriTeaching(SmallLoss):
+    def reads_own_outputs(self) -> bool:
+        # model k's mask comes from its peer's (and with agree, the third model's) losses; only the
+        # estimated keep-rate averages over every model, k included
+        return self.cfg.keep_rate_auto
+
     def inputs_for(self, k: int, num_models: int) -> set[int]:
         c = self.cfg
         if c.agree or c.flip_confident or c.keep_rate_auto or c.holdout:
