@@ -130,8 +130,8 @@ def test_a_resumed_runs_wall_time_counts_the_parts_before_its_resume():
     assert learn.earlier_parts_s([r for r in rows if r["kind"] != "resumed"]) == 0.0
 
 
-def _protocol_sets(protocol: str, method: str, seed: int) -> list[str]:
-    return learn.run_sets(method, "button-press-v3", 0.4, seed, learn.PROTOCOLS[protocol]["set"])
+def _protocol_sets(protocol: str, method: str, seed: int, eps: float = 0.4) -> list[str]:
+    return learn.run_sets(method, "button-press-v3", eps, seed, learn.PROTOCOLS[protocol]["set"])
 
 
 @pytest.mark.parametrize(("protocol", "trend_seeds"), [("cpu-anchor-r4-pess", 3), ("cpu-anchor-r4-fp", 3),
@@ -149,9 +149,10 @@ def test_a_variant_protocols_committed_runs_ran_with_its_settings(protocol, tren
     assert len(list((RUNS / f"learn_{protocol}").glob("trend_*"))) >= trend_seeds
     for folder in sorted((RUNS / f"learn_{protocol}").glob("*_button-press-v3_*")):
         method, seed = folder.name.split("_")[0], int(folder.name.rsplit("_s", 1)[1])
+        eps = float(folder.name.split("_eps", 1)[1].split("_", 1)[0])  # the noise studies run at 0.2 / 0.3 too
         recorded = learn.recorded_config(json.loads((folder / "bench_run.json").read_text()))
-        assert recorded == _want(_protocol_sets(protocol, method, seed))
-        assert recorded != _want(_protocol_sets("cpu-anchor-r4", method, seed))
+        assert recorded == _want(_protocol_sets(protocol, method, seed, eps))
+        assert recorded != _want(_protocol_sets("cpu-anchor-r4", method, seed, eps))
 
 
 def test_label_efficiency_counts_points_over_each_seeds_bc_and_the_labels_by_the_first_checkpoint_20_above():
