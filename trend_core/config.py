@@ -367,7 +367,10 @@ class TrendConfig(_Section):
 
     @model_validator(mode="after")
     def _selected_only_needs_tri(self) -> TrendConfig:
-        if self.reward.backprop_selected_only and (self.selection.method != "tri" or self.selection.keep_rate_auto):
+        from trend_core.selection import make_selector  # (imports this module: not at the top)
+
+        # the selector says whether it reads model k's own outputs (the rule lives there, once)
+        if self.reward.backprop_selected_only and make_selector(self.selection).reads_own_outputs():
             raise ValueError("reward.backprop_selected_only needs selection.method = 'tri' without "
                              "selection.keep_rate_auto (the selection must not read model k's own outputs)")
         return self
