@@ -3,6 +3,8 @@ the trainer may select first and backpropagate through the selected pairs only. 
 selection that is the same gradient; it only changes which peer predictions the selection reads
 (the cache before this step's forward instead of after it)."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -104,3 +106,40 @@ def test_tri_teaching_variants_that_only_read_the_peers_are_accepted():
         assert cfg.reward.backprop_selected_only
         _, stats = _train(_data(n=64), True, epochs=1, **{k: v for k, v in selection.items() if k != "method"})
         assert stats.epochs == 1 and 0 < stats.selected_frac <= 1
+
+
+def test_the_round_records_how_many_slots_it_forwarded_with_gradients():
+    _, full = _train(_data(n=96), False, epochs=2)
+    _, sel = _train(_data(n=96), True, epochs=2)
+    assert full.grad_frac == 1.0
+    # K x m slots per step, m the most pairs any model kept: at least what was kept, short of all
+    assert sel.selected_frac <= sel.grad_frac < 1.0
+
+
+@pytest.mark.parametrize("selected_only", [False, True], ids=["default", "selected_only"])
+def test_trend_train_with_the_key_set_trains_its_rounds_through_the_selected_pairs_only(tmp_path, capsys,
+                                                                                        selected_only):
+    """The key on the command line reaches the learner's rounds: their metrics say how much of each
+    step's forward carried gradients."""
+    from services.cli import main
+    from trend_core.runfolder import RunFolder
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text("[env]\nepisode_length = 100\n[reward]\nhidden = 32\nsegment_length = 20\nepochs = 2\n"
+                   "[query]\ninterval_steps = 100\nper_round = 40\n[sac]\nbatch_size = 32\nhidden = 32\n"
+                   "seed_steps = 100\n[bc]\npretrain_steps = 10\n"
+                   "[train]\neval_every = 1000\neval_episodes = 1\ncheckpoint_every = 1000\ntorch_threads = 1\n")
+    run = tmp_path / "run"
+    args = ["train", "-c", str(cfg), "--run-dir", str(run), "--steps", "300", "--no-progress"]
+    if selected_only:
+        args += ["--set", "reward.backprop_selected_only=true"]
+    assert main(args) == 0
+    capsys.readouterr()
+    rounds = RunFolder(run).read_metrics("reward")
+    assert len(rounds) >= 2
+    assert json.loads((run / "config.json").read_text())["reward"]["backprop_selected_only"] is selected_only
+    for r in rounds:
+        if selected_only:
+            assert r["selected_frac"] <= r["reward_grad_frac"] < 1.0
+        else:
+            assert r["reward_grad_frac"] == 1.0

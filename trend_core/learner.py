@@ -349,7 +349,8 @@ class TrendLearner:
         """The metrics every reward round logs, in `trend train` and in the learner service alike."""
         return {"reward_epochs": stats.epochs, "reward_recent_epochs": stats.recent_epochs,
                 "reward_acc": stats.train_acc, "reward_loss": stats.loss,
-                "selected_frac": stats.selected_frac, "clean_ratio": stats.clean_ratio,
+                "selected_frac": stats.selected_frac, "reward_grad_frac": stats.grad_frac,
+                "clean_ratio": stats.clean_ratio,
                 "clean_ratio_last_epoch": stats.clean_ratio_last_epoch,
                 "labels_total": stats.labels, **self._round_demo,
                 **({"demo_pairs_total": self.prefs.n_demo} if self.cfg.reward.demo_pairs else {}),

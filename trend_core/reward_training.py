@@ -96,6 +96,9 @@ class RoundStats:
     train_acc: float = 0.0  # ensemble accuracy against the given labels, last epoch
     loss: float = 0.0
     selected_frac: float = 0.0  # share of (model, pair) slots trained on
+    # share of (model, pair) slots forwarded with gradients, last epoch: 1 on the default path,
+    # about selected_frac under reward.backprop_selected_only (the record that it ran that way)
+    grad_frac: float = 1.0
     clean_ratio: float = float("nan")  # share of trained-on targets that agree with the truth
     epoch_clean_ratio: list[float] = field(default_factory=list)
 
@@ -176,6 +179,7 @@ class RewardTrainer:
             ep = self._pass(data, epoch if fresh or self.cfg.rewarm_each_round else self.epochs_done)
             stats.epochs = stats.recent_epochs + epoch + 1
             stats.train_acc, stats.loss, stats.selected_frac = ep["acc"], ep["loss"], ep["selected_frac"]
+            stats.grad_frac = ep["grad_frac"]
             stats.epoch_clean_ratio.append(ep["clean_ratio"])
             # PEBBLE stops on accuracy against the given labels; RIME on the targets it trained on
             # (selected, flips applied), which a noisy label set can reach.
@@ -289,17 +293,19 @@ class RewardTrainer:
         n, bs, k_models = len(data), self.cfg.batch_size, len(self.ensemble)
         self._grow_cache(n)
         if n - start <= 0:
-            return {"acc": 0.0, "acc_selected": 0.0, "loss": 0.0, "selected_frac": 0.0, "clean_ratio": float("nan")}
+            return {"acc": 0.0, "acc_selected": 0.0, "loss": 0.0, "selected_frac": 0.0, "grad_frac": 0.0,
+                    "clean_ratio": float("nan")}
         # (K, n - start): each model its own order
         perms = np.stack([start + self.rng.permutation(n - start) for _ in range(k_models)])
         # loss, correct, total, sel_correct, sel_total, kept, clean, known: summed over the epoch
         sums = torch.zeros(8, device=self.device)
-        slots = 0
+        slots = grad_slots = 0
         step = self._minibatch_selected if self.selected_only else self._minibatch
         for first in range(0, n - start, bs):
             idx = perms[:, first:first + bs]  # (K, b): model k's minibatch is row k
-            total_loss = step(data, idx, epoch, sums)
+            total_loss, with_grad = step(data, idx, epoch, sums)
             slots += idx.size
+            grad_slots += with_grad
             self.opt.zero_grad(set_to_none=True)
             total_loss.backward()
             self.opt.step()
@@ -309,13 +315,15 @@ class RewardTrainer:
             "acc_selected": sel_correct / max(sel_total, 1),  # against the targets trained on
             "loss": loss / ((n - start) * k_models),
             "selected_frac": kept / max(slots, 1),
+            "grad_frac": grad_slots / max(slots, 1),
             "clean_ratio": clean / known if known else float("nan"),
         }
 
     def _minibatch(self, data: PreferenceDataset | LabelPrefix, idx: np.ndarray, epoch: int,
-                   sums: torch.Tensor) -> torch.Tensor:
+                   sums: torch.Tensor) -> tuple[torch.Tensor, int]:
         """One step's summed loss: one batched forward with gradients over all K minibatches, then
-        the K selections (peers' predictions from the cache this forward has just refreshed)."""
+        the K selections (peers' predictions from the cache this forward has just refreshed). Also
+        returns how many (model, pair) slots the forward with gradients covered: all of them."""
         k_models, dev = len(self.ensemble), self.device
         rows = np.arange(k_models)[:, None]
         obs = torch.as_tensor(data.obs[idx], device=dev)
@@ -335,15 +343,16 @@ class RewardTrainer:
             loss_k = (preference_loss(own, target) * mask).sum() / mask.sum().clamp(min=1)
             total_loss = total_loss + loss_k
             self._tally(sums, own.detach(), y, mask, target, y_true[k], loss_k)
-        return total_loss
+        return total_loss, idx.size
 
     def _minibatch_selected(self, data: PreferenceDataset | LabelPrefix, idx: np.ndarray, epoch: int,
-                            sums: torch.Tensor) -> torch.Tensor:
+                            sums: torch.Tensor) -> tuple[torch.Tensor, int]:
         """reward.backprop_selected_only: the K selections first (peers' predictions from the cache as
         their last passes left it), then one batched forward with gradients over only the selected
         pairs and one without over the rest. The unselected pairs add nothing to a model's loss, so
         the gradient is the same one; their no-grad forward still refreshes the cache and the
-        statistics. With the paper's keep-rate 0.6 that is ~0.75x the arithmetic of a step."""
+        statistics. With the paper's keep-rate 0.6 that is ~0.75x the arithmetic of a step. Also returns
+        how many (model, pair) slots the forward with gradients covered: K x m."""
         k_models, dev = len(self.ensemble), self.device
         rows = np.arange(k_models)[:, None]
         idx_t = torch.as_tensor(idx, device=dev)
@@ -377,7 +386,7 @@ class RewardTrainer:
                       / mask[k].sum().clamp(min=1))
             total_loss = total_loss + loss_k
             self._tally(sums, own_d[k], y_all[k], mask[k], target[k], y_true[k], loss_k)
-        return total_loss
+        return total_loss, k_models * m
 
     @staticmethod
     def _tally(sums: torch.Tensor, own_d: torch.Tensor, y: torch.Tensor, mask: torch.Tensor,
