@@ -1,0 +1,94 @@
+"""Does sac.reward_pessimism's spread term follow or fight the true reward? A diagnostic on saved runs.
+
+For each run checkpoint: r̂'s members on the segment pool's steps (the last 100 episodes: the states
+the policy now visits), each member standardised by the (shift, scale) the learner last computed over
+its replay buffer, as SAC's reward sees them. Reports the correlation with the simulator's per-step
+reward (and per 50-step segment) of the members' mean, of the pessimistic reward (mean − β × spread)
+and of the spread itself, and how closely the members agree. The baseline is the plain ensemble mean
+(β = 0), on the same steps. It reads the simulator's reward only to score; nothing is trained.
+
+    python bench/reward_spread.py --quick runs/x/trend_button-press-v3_eps0.3_s0
+    python bench/reward_spread.py runs/x/trend_... runs/y/pebble_...   # every 20k checkpoint from 30k
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from _common import emit
+
+from trend_core.config import migrate_stored
+from trend_core.queries import SegmentPool
+from trend_core.reward import RewardEnsemble
+from trend_core.runfolder import RunFolder
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def probe(path: Path) -> dict:
+    ck = RunFolder.load_checkpoint(path)
+    learner, cfg = ck["learner"], migrate_stored(ck["config"])
+    pool = SegmentPool()
+    pool.load_state_dict(learner["pool"])
+    segs = [pool.get(int(i)) for i in pool.ids()]
+    obs = torch.as_tensor(np.concatenate([s.obs[:-1] for s in segs]))
+    act = torch.as_tensor(np.concatenate([s.actions for s in segs]))
+    true = np.concatenate([s.rewards for s in segs])
+    rc, k = cfg["reward"], learner["ensemble"]["layers.0.weight"].shape[0]
+    ens = RewardEnsemble(obs.shape[1], act.shape[1], k, rc["hidden"], rc["layers"], 0)
+    ens.load_state_dict(learner["ensemble"])
+    with torch.no_grad():
+        r = torch.stack([ens.member_forward(i, obs, act) for i in range(k)]).squeeze(-1)
+    norm = learner["member_norm"]
+    if norm is not None:  # as SAC's reward sees the members (RewardEnsemble.reward with pessimism)
+        norm = torch.as_tensor(norm)
+        r = (r - norm[0, :, None]) / norm[1, :, None]
+    z = r.numpy()
+    mean, spread = z.mean(0), z.std(0, ddof=1)  # torch's std: the learner's pessimistic() uses it
+    beta = float(cfg["sac"].get("reward_pessimism", 0.0)) or 1.0
+    pess = mean - beta * spread
+    h = segs[0].length
+    seg = lambda x: x.reshape(-1, h).sum(1)  # noqa: E731
+    return {"checkpoint": str(path), "env_steps": int(learner["counters"]["env_steps"]), "steps": len(true),
+            "beta": beta, "corr_mean": _corr(mean, true), "corr_pessimistic": _corr(pess, true),
+            "corr_spread": _corr(spread, true), "seg_corr_mean": _corr(seg(mean), seg(true)),
+            "seg_corr_pessimistic": _corr(seg(pess), seg(true)), "seg_corr_spread": _corr(seg(spread), seg(true)),
+            "spread_mean": float(spread.mean()), "mean_std": float(mean.std()),
+            "member_agreement": float(np.mean([_corr(z[i], z[j]) for i in range(k) for j in range(i + 1, k)]))}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", help="run folders (holding checkpoints/)")
+    p.add_argument("--quick", action="store_true", help="one checkpoint per run: its latest")
+    p.add_argument("--every", type=int, default=20_000, help="checkpoints every this many env steps, from 30k")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    rows = []
+    for run in map(Path, args.runs):
+        cks = sorted(run.glob("checkpoints/ckpt_*.pt"))
+        if not cks:
+            sys.exit(f"{run}: no checkpoints/ckpt_*.pt")
+        steps = {c: int(c.stem.split("_")[1]) for c in cks}
+        every = [c for c in cks if steps[c] >= 30_000 and (steps[c] - 30_000) % args.every == 0]
+        pick = cks[-1:] if args.quick else every
+        for c in pick:
+            r = probe(c)
+            rows.append({"run": run.name, **r})
+            print(f"{run.name[:36]:36s} {r['env_steps'] // 1000:4d}k  step corr: mean {r['corr_mean']:.3f} "
+                  f"pessimistic {r['corr_pessimistic']:.3f} spread {r['corr_spread']:+.3f} | segment: mean "
+                  f"{r['seg_corr_mean']:.3f} pessimistic {r['seg_corr_pessimistic']:.3f} | members agree "
+                  f"{r['member_agreement']:.3f}", file=sys.stderr)
+    gain = [r["corr_pessimistic"] - r["corr_mean"] for r in rows]
+    emit({"bench": "reward_spread", "checkpoints": len(rows), "rows": rows,
+          "pessimistic_minus_mean_corr": float(np.mean(gain))})
+
+
+if __name__ == "__main__":
+    main()
