@@ -3,9 +3,10 @@
 For each run checkpoint: r̂'s members on the segment pool's steps (the last 100 episodes: the states
 the policy now visits), each member standardised by the (shift, scale) the learner last computed over
 its replay buffer, as SAC's reward sees them. Reports the correlation with the simulator's per-step
-reward (and per 50-step segment) of the members' mean, of the pessimistic reward (mean − β × spread)
-and of the spread itself, and how closely the members agree. The baseline is the plain ensemble mean
-(β = 0), on the same steps. It reads the simulator's reward only to score; nothing is trained.
+reward (and per 50-step segment) of the pessimistic reward (mean − β × spread of the standardised
+members) and of the spread itself, and how closely the members agree. The baseline is what SAC trains
+on without the term, the plain ensemble mean (β = 0), on the same steps. It reads the simulator's
+reward only to score; nothing is trained.
 
     python bench/reward_spread.py --quick runs/x/trend_button-press-v3_eps0.3_s0
     python bench/reward_spread.py runs/x/trend_... runs/y/pebble_...   # every 20k checkpoint from 30k
@@ -31,36 +32,52 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1])
 
 
+class SacView:
+    """A checkpoint's reward models as SAC saw them: the plain ensemble mean (what SAC trains on
+    without the term), the pessimistic reward (with it: RewardEnsemble.reward, the learner's own
+    formula) and the members standardised by the learner's last (shift, scale) over its replay."""
+
+    def __init__(self, learner: dict, cfg: dict):
+        rc, self.k = cfg["reward"], learner["ensemble"]["layers.0.weight"].shape[0]
+        w0 = learner["ensemble"]["layers.0.weight"]
+        act_dim = learner["replay"]["act"].shape[1]
+        self.ens = RewardEnsemble(w0.shape[1] - act_dim, act_dim, self.k, rc["hidden"], rc["layers"], 0)
+        self.ens.load_state_dict(learner["ensemble"])
+        norm = learner["member_norm"]
+        self.norm = None if norm is None else torch.as_tensor(norm)
+        self.beta = float(cfg["sac"].get("reward_pessimism", 0.0))
+
+    @torch.no_grad()
+    def __call__(self, obs: np.ndarray, act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        o, a = torch.as_tensor(obs), torch.as_tensor(act)
+        mean = self.ens.reward(o, a).numpy()
+        beta = self.beta or 1.0  # a run without the term: what beta = 1 would have given it
+        pess = self.ens.reward(o, a, beta, self.norm).numpy()
+        r = torch.stack([self.ens.member_forward(i, o, a) for i in range(self.k)]).squeeze(-1)
+        if self.norm is not None:
+            r = (r - self.norm[0, :, None]) / self.norm[1, :, None]
+        return mean, pess, r.numpy()
+
+
 def probe(path: Path) -> dict:
     ck = RunFolder.load_checkpoint(path)
-    learner, cfg = ck["learner"], migrate_stored(ck["config"])
+    learner = ck["learner"]
+    view = SacView(learner, migrate_stored(ck["config"]))
     pool = SegmentPool()
     pool.load_state_dict(learner["pool"])
     segs = [pool.get(int(i)) for i in pool.ids()]
-    obs = torch.as_tensor(np.concatenate([s.obs[:-1] for s in segs]))
-    act = torch.as_tensor(np.concatenate([s.actions for s in segs]))
     true = np.concatenate([s.rewards for s in segs])
-    rc, k = cfg["reward"], learner["ensemble"]["layers.0.weight"].shape[0]
-    ens = RewardEnsemble(obs.shape[1], act.shape[1], k, rc["hidden"], rc["layers"], 0)
-    ens.load_state_dict(learner["ensemble"])
-    with torch.no_grad():
-        r = torch.stack([ens.member_forward(i, obs, act) for i in range(k)]).squeeze(-1)
-    norm = learner["member_norm"]
-    if norm is not None:  # as SAC's reward sees the members (RewardEnsemble.reward with pessimism)
-        norm = torch.as_tensor(norm)
-        r = (r - norm[0, :, None]) / norm[1, :, None]
-    z = r.numpy()
-    mean, spread = z.mean(0), z.std(0, ddof=1)  # torch's std: the learner's pessimistic() uses it
-    beta = float(cfg["sac"].get("reward_pessimism", 0.0)) or 1.0
-    pess = mean - beta * spread
+    mean, pess, z = view(np.concatenate([s.obs[:-1] for s in segs]), np.concatenate([s.actions for s in segs]))
+    spread = z.std(0, ddof=1)  # the spread the pessimistic reward subtracts (torch's unbiased std)
     h = segs[0].length
     seg = lambda x: x.reshape(-1, h).sum(1)  # noqa: E731
     return {"checkpoint": str(path), "env_steps": int(learner["counters"]["env_steps"]), "steps": len(true),
-            "beta": beta, "corr_mean": _corr(mean, true), "corr_pessimistic": _corr(pess, true),
+            "beta": view.beta or 1.0, "corr_mean": _corr(mean, true), "corr_pessimistic": _corr(pess, true),
             "corr_spread": _corr(spread, true), "seg_corr_mean": _corr(seg(mean), seg(true)),
             "seg_corr_pessimistic": _corr(seg(pess), seg(true)), "seg_corr_spread": _corr(seg(spread), seg(true)),
-            "spread_mean": float(spread.mean()), "mean_std": float(mean.std()),
-            "member_agreement": float(np.mean([_corr(z[i], z[j]) for i in range(k) for j in range(i + 1, k)]))}
+            "spread_mean": float(spread.mean()),
+            "member_agreement": float(np.mean([_corr(z[i], z[j]) for i in range(view.k)
+                                               for j in range(i + 1, view.k)]))}
 
 
 def main() -> None:
