@@ -24,7 +24,7 @@ from _common import emit
 
 from trend_core.config import migrate_stored
 from trend_core.queries import SegmentPool
-from trend_core.reward import RewardEnsemble
+from trend_core.reward import RewardEnsemble, pessimistic, standardised
 from trend_core.runfolder import RunFolder
 
 
@@ -34,29 +34,25 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
 
 class SacView:
     """A checkpoint's reward models as SAC saw them: the plain ensemble mean (what SAC trains on
-    without the term), the pessimistic reward (with it: RewardEnsemble.reward, the learner's own
-    formula) and the members standardised by the learner's last (shift, scale) over its replay."""
+    without the term), the pessimistic reward (with it: the learner's own ``pessimistic``) and the
+    members standardised by the learner's last (shift, scale) over its replay."""
 
     def __init__(self, learner: dict, cfg: dict):
-        rc, self.k = cfg["reward"], learner["ensemble"]["layers.0.weight"].shape[0]
-        w0 = learner["ensemble"]["layers.0.weight"]
-        act_dim = learner["replay"]["act"].shape[1]
+        w0 = learner["ensemble"]["layers.0.weight"]  # (K, in, out)
+        self.k, act_dim = w0.shape[0], learner["replay"]["act"].shape[1]
+        rc = cfg["reward"]
         self.ens = RewardEnsemble(w0.shape[1] - act_dim, act_dim, self.k, rc["hidden"], rc["layers"], 0)
         self.ens.load_state_dict(learner["ensemble"])
         norm = learner["member_norm"]
         self.norm = None if norm is None else torch.as_tensor(norm)
-        self.beta = float(cfg["sac"].get("reward_pessimism", 0.0))
+        # a run without the term: what beta = 1 would have given it
+        self.beta = float(cfg["sac"].get("reward_pessimism", 0.0)) or 1.0
 
     @torch.no_grad()
     def __call__(self, obs: np.ndarray, act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        o, a = torch.as_tensor(obs), torch.as_tensor(act)
-        mean = self.ens.reward(o, a).numpy()
-        beta = self.beta or 1.0  # a run without the term: what beta = 1 would have given it
-        pess = self.ens.reward(o, a, beta, self.norm).numpy()
-        r = torch.stack([self.ens.member_forward(i, o, a) for i in range(self.k)]).squeeze(-1)
-        if self.norm is not None:
-            r = (r - self.norm[0, :, None]) / self.norm[1, :, None]
-        return mean, pess, r.numpy()
+        r = self.ens(torch.as_tensor(obs), torch.as_tensor(act))  # (K, N): every member, one pass
+        return (r.mean(0).numpy(), pessimistic(r, self.beta, self.norm).numpy(),
+                standardised(r, self.norm).numpy())
 
 
 def probe(path: Path) -> dict:
@@ -72,7 +68,7 @@ def probe(path: Path) -> dict:
     h = segs[0].length
     seg = lambda x: x.reshape(-1, h).sum(1)  # noqa: E731
     return {"checkpoint": str(path), "env_steps": int(learner["counters"]["env_steps"]), "steps": len(true),
-            "beta": view.beta or 1.0, "corr_mean": _corr(mean, true), "corr_pessimistic": _corr(pess, true),
+            "beta": view.beta, "corr_mean": _corr(mean, true), "corr_pessimistic": _corr(pess, true),
             "corr_spread": _corr(spread, true), "seg_corr_mean": _corr(seg(mean), seg(true)),
             "seg_corr_pessimistic": _corr(seg(pess), seg(true)), "seg_corr_spread": _corr(seg(spread), seg(true)),
             "spread_mean": float(spread.mean()),

@@ -139,11 +139,18 @@ class RewardEnsemble(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
+def standardised(r: torch.Tensor, member_norm: torch.Tensor | None) -> torch.Tensor:
+    """(K, N) member rewards, each shifted and scaled by its (shift, scale) in ``member_norm`` (2, K);
+    as they are where none is given."""
+    if member_norm is None:
+        return r
+    return (r - member_norm[0, :, None]) / member_norm[1, :, None]
+
+
 def pessimistic(r: torch.Tensor, beta: float, member_norm: torch.Tensor | None = None) -> torch.Tensor:
     """(K, N) member rewards -> (N,): mean - beta * std over the members, each first standardised
     by its (shift, scale) in ``member_norm`` (2, K) where given."""
-    if member_norm is not None:
-        r = (r - member_norm[0, :, None]) / member_norm[1, :, None]
+    r = standardised(r, member_norm)
     return r.mean(0) - beta * r.std(0)
 
 
