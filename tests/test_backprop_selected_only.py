@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.train_helpers import write_tiny_train_config
 from trend_core.config import RewardConfig, SelectionConfig, load_config
 from trend_core.reward import RewardEnsemble
 from trend_core.reward_training import PreferenceDataset, RewardTrainer
@@ -124,11 +125,7 @@ def test_trend_train_with_the_key_set_trains_its_rounds_through_the_selected_pai
     from services.cli import main
     from trend_core.runfolder import RunFolder
 
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text("[env]\nepisode_length = 100\n[reward]\nhidden = 32\nsegment_length = 20\nepochs = 2\n"
-                   "[query]\ninterval_steps = 100\nper_round = 40\n[sac]\nbatch_size = 32\nhidden = 32\n"
-                   "seed_steps = 100\n[bc]\npretrain_steps = 10\n"
-                   "[train]\neval_every = 1000\neval_episodes = 1\ncheckpoint_every = 1000\ntorch_threads = 1\n")
+    cfg = write_tiny_train_config(tmp_path / "tiny.toml", query={"per_round": 40})
     run = tmp_path / "run"
     args = ["train", "-c", str(cfg), "--run-dir", str(run), "--steps", "300", "--no-progress"]
     if selected_only:

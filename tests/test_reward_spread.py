@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from services.cli import main
+from tests.train_helpers import write_tiny_train_config
 from trend_core.runfolder import RunFolder
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -16,11 +17,8 @@ import reward_spread  # noqa: E402
 
 
 def test_its_pessimistic_reward_is_the_one_the_run_relabelled_its_replay_with(tmp_path, capsys):
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text("[env]\nepisode_length = 100\n[reward]\nhidden = 32\nsegment_length = 20\nepochs = 2\n"
-                   "[query]\ninterval_steps = 100\nper_round = 20\n[sac]\nbatch_size = 32\nhidden = 32\n"
-                   "seed_steps = 100\nreward_pessimism = 1.0\n[bc]\npretrain_steps = 10\n"
-                   "[train]\neval_every = 1000\neval_episodes = 1\ncheckpoint_every = 300\ntorch_threads = 1\n")
+    cfg = write_tiny_train_config(tmp_path / "tiny.toml", sac={"reward_pessimism": 1.0},
+                                  train={"checkpoint_every": 300})
     run = tmp_path / "run"
     assert main(["train", "-c", str(cfg), "--run-dir", str(run), "--steps", "300", "--no-progress"]) == 0
     capsys.readouterr()

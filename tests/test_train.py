@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from services.cli import main
+from tests.train_helpers import write_tiny_train_config
 from trend_core.config import load_config
 from trend_core.driver import Trainer
 from trend_core.runfolder import RunFolder
@@ -30,28 +31,8 @@ def _cfg(compile_: bool = False, **train):
 
 
 def test_trend_train_cli_finishes_and_writes_metrics_and_a_checkpoint(tmp_path, capsys):
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text("""
-[env]
-episode_length = 100
-[reward]
-hidden = 32
-segment_length = 20
-epochs = 2
-[query]
-interval_steps = 200
-per_round = 20
-[sac]
-batch_size = 32
-hidden = 32
-seed_steps = 100
-[bc]
-pretrain_steps = 20
-[train]
-eval_every = 200
-eval_episodes = 1
-checkpoint_every = 200
-""")
+    cfg = write_tiny_train_config(tmp_path / "tiny.toml", query={"interval_steps": 200}, bc={"pretrain_steps": 20},
+                                  train={"eval_every": 200, "checkpoint_every": 200})
     run = tmp_path / "run"
     assert main(["train", "-c", str(cfg), "--run-dir", str(run), "--steps", "300", "--no-progress"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -15,7 +15,7 @@ import pytest
 
 from services.bus import trend_pb2 as pb
 from services.labeller.store import true_preference
-from tests.svc_helpers import status, write_config
+from tests.svc_helpers import metrics, status, write_config
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,7 +30,8 @@ def test_trend_up_set_keys_take_effect_in_learner_labeller_and_actor(tmp_path):
            "--steps", "500", "--no-progress",
            "--set", "query.per_round=7",              # the learner asks 7 queries a round (the file says 20)
            "--set", "teacher.eps=1.0",                # the labeller flips every label
-           "--set", "actor.record_physics=false"]     # actors send no physics state
+           "--set", "actor.record_physics=false",     # actors send no physics state
+           "--set", "reward.backprop_selected_only=true"]  # rounds backpropagate the selected pairs only
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert status(run)["done"]
@@ -45,6 +46,10 @@ def test_trend_up_set_keys_take_effect_in_learner_labeller_and_actor(tmp_path):
     assert len(decided) >= 7
     assert all(ch == (pb.PreferenceLabel.FIRST if pref == 1.0 else pb.PreferenceLabel.SECOND)
                for pref, ch in decided)
+    # learner: its reward rounds forwarded with gradients only (about) the pairs tri-teaching kept
+    reward_rounds = metrics(run, "reward")
+    assert len(reward_rounds) >= 2
+    assert all(r["selected_frac"] <= r["reward_grad_frac"] < 1.0 for r in reward_rounds), reward_rounds
     # actor: the segments it published carry no physics
     for payload, _ in rows:
         q = pb.PreferenceQuery()
@@ -56,7 +61,8 @@ def test_trend_up_set_keys_take_effect_in_learner_labeller_and_actor(tmp_path):
     assert resolved["teacher"]["eps"] == 1.0 and resolved["query"]["per_round"] == 7
     for name in ("learner", "labeller", "actor-0", "eval-0"):
         eff = json.loads((run / "config" / f"{name}.json").read_text())
-        assert (eff["teacher"]["eps"], eff["query"]["per_round"], eff["actor"]["record_physics"]) == (1.0, 7, False)
+        assert (eff["teacher"]["eps"], eff["query"]["per_round"], eff["actor"]["record_physics"],
+                eff["reward"]["backprop_selected_only"]) == (1.0, 7, False, True)
     assert json.loads((run / "config" / "eval-0.json").read_text())["actor"]["role"] == "eval"
 
 
