@@ -1,8 +1,9 @@
 """Actor throughput: env steps/s of the real actor service against the bare simulator loop.
 
-Actor: `trend actor` as its own process, acting with a published policy (numpy forward pass),
-recording physics state per step, encoding and publishing 50-step segments over Zenoh to this
-process, with unlimited credits. Rate measured at the receiver from first to last segment.
+Actor: `trend actor` as its own process, acting with a published policy (`actor.policy_kernel`:
+the compiled kernel where it builds, else numpy), recording physics state per step, encoding and
+publishing 50-step segments over Zenoh to this process, with unlimited credits. Rate measured at the
+receiver from first to last segment.
 Baseline: the bare simulator loop over the very same steps — the actor's env, same seed, the
 actions it published replayed open loop (MuJoCo is deterministic, so the physics work is
 identical; policy actions cost the simulator more contacts than random ones would).
@@ -36,6 +37,7 @@ from services.bus.session import Inbox, open_session
 from services.config import BusConfig
 from trend_core.config import SACConfig
 from trend_core.envs import MetaWorldEnv
+from trend_core.native_policy import resolve as resolve_policy_kernel
 from trend_core.sac import Actor, NumpyPolicy
 
 
@@ -74,7 +76,8 @@ def policy_state() -> dict:
     return Actor(39, 4, cfg.hidden, cfg.layers, cfg.log_std_min, cfg.log_std_max).state_dict()
 
 
-def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, float, int, list[list[np.ndarray]]]:
+def actor_rate(task: str, episodes: int, num_envs: int,
+               policy_kernel: str) -> tuple[float, float, int, list[list[np.ndarray]]]:
     """Steps/s at the receiver, the actor process's CPU seconds a step (between its first and last
     segment, so start-up is not counted), the steps and the actions each env took."""
     with socket.socket() as s:
@@ -94,7 +97,7 @@ def actor_rate(task: str, episodes: int, num_envs: int) -> tuple[float, float, i
         conf = Path(tmp) / "c.toml"
         conf.write_text(f'run = "bench"\n[env]\ntask = "{task}"\n')
         env = {"TREND_BUS__CONNECT": json.dumps([ep]), "TREND_ACTOR__ID": "a0",
-               "TREND_ACTOR__NUM_ENVS": str(num_envs)}
+               "TREND_ACTOR__NUM_ENVS": str(num_envs), "TREND_ACTOR__POLICY_KERNEL": policy_kernel}
         proc = spawn_cli(["actor", "-c", str(conf), "--episodes", str(episodes)], env=env)
         times, steps, segs = [], 0, []
         cpu: list[tuple[int, float]] = []  # (steps received, actor CPU seconds) at each batch
@@ -142,34 +145,43 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--num-envs", type=int, default=4, help="envs per actor (actor.num_envs)")
+    p.add_argument("--policy-kernel", default="auto", choices=["auto", "native", "numpy"],
+                   help="the actor's policy forward pass (actor.policy_kernel)")
     args = p.parse_args()
     episodes = (2 if args.quick else args.episodes) * args.num_envs
     from services.config import actor_seed_offset
 
     cfg = SACConfig()
-    policy = NumpyPolicy(policy_state(), cfg.log_std_min, cfg.log_std_max)
-    rates, bases, floors, cpu_ratios = [], [], [], []
+    kernel = resolve_policy_kernel(args.policy_kernel)  # what the actor process resolves it to
+    policy = NumpyPolicy(policy_state(), cfg.log_std_min, cfg.log_std_max, kernel=kernel)
+    numpy_policy = NumpyPolicy(policy_state(), cfg.log_std_min, cfg.log_std_max)
+    rates, bases, floors, numpy_floors, cpu_ratios = [], [], [], [], []
     for _ in range(1 if args.quick else args.repeats):  # interleaved: machine drift hits both alike
-        rate, cpu_actor, steps, per_env = actor_rate(args.task, episodes, args.num_envs)
+        rate, cpu_actor, steps, per_env = actor_rate(args.task, episodes, args.num_envs, kernel)
         seed = actor_seed_offset("a0", 0)  # the actor's seed (train.seed 0)
         base, cpu_bare = bare_loop(args.task, seed, per_env)
         floors.append(bare_loop(args.task, seed, per_env, policy)[0])
+        numpy_floors.append(bare_loop(args.task, seed, per_env, numpy_policy)[0] if kernel != "numpy"
+                            else floors[-1])
         rates.append(rate)
         bases.append(base)
         cpu_ratios.append(cpu_bare / cpu_actor)
     rate, base, floor = float(np.median(rates)), float(np.median(bases)), float(np.median(floors))
+    numpy_floor = float(np.median(numpy_floors))
     cpu_ratio = float(np.median(cpu_ratios))
     # The CPU-time ratio (bare loop's CPU a step / the actor process's, all its threads) is a second
     # view that other load on the machine hardly moves; the wall-clock ratio is the figure.
     print(f"bare simulator loop: {base:.0f} steps/s; actor service ({args.num_envs} envs, one batched policy "
           f"call a step): {rate:.0f} steps/s ({steps} steps published, physics recorded); "
           f"CPU a step: ratio {cpu_ratio:.2f}; bare loop + the same policy calls: {floor:.0f} steps/s "
-          f"({floor / base:.2f} of bare: acting with the network, before any bookkeeping)")
+          f"({floor / base:.2f} of bare: acting with the network, before any bookkeeping; policy kernel "
+          f"{kernel}; through numpy {numpy_floor:.0f} steps/s, {numpy_floor / base:.2f})")
     emit({"bench": "actor", "task": args.task, "bare_steps_per_s": base, "actor_steps_per_s": rate,
           "steps": steps, "repeats": len(rates), "num_envs": args.num_envs, "ratio": rate / base,
           "ratios": [r / b for r, b in zip(rates, bases, strict=True)], "cpu_ratio": cpu_ratio,
           "bare_with_policy_steps_per_s": floor, "policy_floor_ratio": floor / base,
-          "ratio_to_policy_floor": rate / floor})
+          "ratio_to_policy_floor": rate / floor, "policy_kernel": kernel,
+          "bare_with_numpy_policy_steps_per_s": numpy_floor, "numpy_policy_floor_ratio": numpy_floor / base})
 
 
 if __name__ == "__main__":

@@ -53,6 +53,10 @@ class ActorConfig(_Section):
     num_envs: int = Field(1, ge=1, le=64)  # explore: envs stepped together, one batched policy call
     policy_wait_s: float = Field(30.0, gt=0)  # wait this long for a first policy, then act randomly
     eval_pause_s: float = Field(0.0, ge=0)  # eval actor: pause between episodes
+    # The policy's forward pass: "native" compiles trend_core/native/policy.c with the machine's C
+    # compiler on first use (reads the weights once per 4 rows; BLAS reads them once per row),
+    # "numpy" through numpy/BLAS, "auto" native where it builds, else numpy with a warning.
+    policy_kernel: Literal["auto", "native", "numpy"] = "auto"
 
 
 class LearnerServiceConfig(_Section):

@@ -31,6 +31,7 @@ from torch import nn
 
 from trend_core.config import SACConfig
 from trend_core.kernels import MaybeCompiled, adam, use_bf16
+from trend_core.native_policy import MODE_MEAN, MODE_RAW, MODE_SAMPLE, NativeForward
 from trend_core.nets import EnsembleLayerNorm, EnsembleLinear, mlp
 
 
@@ -364,16 +365,29 @@ class SAC:
 class NumpyPolicy:
     """The actor's forward pass in numpy, for rollout processes: one env step needs a 1x39 input
     through a few small matrices, where torch's per-call overhead would cost more than the
-    simulator step itself. Same weights, same outputs as :class:`Actor` (a test checks it)."""
+    simulator step itself. Same weights, same outputs as :class:`Actor` (a test checks it).
+    ``kernel="native"`` computes the same functions through the compiled kernel of
+    :mod:`trend_core.native_policy` (the same noise draws; other rounding, so other last bits)."""
 
-    def __init__(self, state_dict: dict, log_std_min: float, log_std_max: float, seed: int = 0):
+    def __init__(self, state_dict: dict, log_std_min: float, log_std_max: float, seed: int = 0,
+                 kernel: str = "numpy"):
         keys = sorted({k.rsplit(".", 1)[0] for k in state_dict}, key=lambda k: int(k.split(".")[1]))
         self.layers = [(state_dict[f"{k}.weight"].detach().cpu().numpy().T.astype(np.float32).copy(),
                         state_dict[f"{k}.bias"].detach().cpu().numpy().astype(np.float32).copy()) for k in keys]
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
         self.rng = np.random.default_rng(seed)
+        if kernel not in ("numpy", "native"):
+            raise ValueError(f"kernel must be 'numpy' or 'native', not {kernel!r}")
+        self.kernel = kernel
+        self.native = None
+        if kernel == "native":
+            self.native = NativeForward(self.layers, log_std_min, log_std_max)
 
     def _forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.native is not None:
+            out = self.native(obs, MODE_RAW)
+            half = out.shape[-1] // 2
+            return out[..., :half], out[..., half:]
         out = self._forward_rows(np.asarray(obs, np.float32)).copy()
         half = out.shape[-1] // 2
         mu, log_std = out[..., :half], out[..., half:]  # slicing: np.split costs ~5 us a call
@@ -399,6 +413,8 @@ class NumpyPolicy:
         return x
 
     def mean_action(self, obs: np.ndarray) -> np.ndarray:
+        if self.native is not None:
+            return self.native(obs, MODE_MEAN)
         out = self._forward_rows(np.asarray(obs, np.float32))
         return np.tanh(out[..., : out.shape[-1] // 2])
 
@@ -408,6 +424,10 @@ class NumpyPolicy:
         temporary on a few-row array costs a microsecond or two of the actor's step). ``noise``:
         standard-normal rows shaped like the actions (sac.noise_beta's coloured noise), else white
         noise from this policy's own generator."""
+        if self.native is not None:
+            shape = np.shape(obs)[:-1] + (self.native.act_dim,)
+            noise = self.rng.standard_normal(shape, dtype=np.float32) if noise is None else noise
+            return self.native(obs, MODE_SAMPLE, noise)
         out = self._forward_rows(np.asarray(obs, np.float32))
         half = out.shape[-1] // 2
         mu, std = out[..., :half], out[..., half:]

@@ -21,6 +21,7 @@ from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig, actor_seed_offset, resolve_actor_id
 from trend_core.envs import MetaWorldEnv
 from trend_core.exploration import EpisodeNoise
+from trend_core.native_policy import resolve as resolve_policy_kernel
 from trend_core.sac import Actor as PolicyNet
 from trend_core.sac import NumpyPolicy
 from trend_core.segments import SegmentRecorder
@@ -34,6 +35,7 @@ class ActorService:
         self.keys = Keys(cfg.run)
         offset = actor_seed_offset(self.id, ac.seed_offset)
         self.seed = cfg.train.seed * 1_000_000 + offset + (500_000 if self.role == "eval" else 0)
+        self.policy_kernel = resolve_policy_kernel(ac.policy_kernel)  # before anything starts
         n_envs = ac.num_envs if self.role == "explore" else 1
         self.envs = [MetaWorldEnv(cfg.env.task, self.seed + 7919 * i, cfg.env.episode_length) for i in range(n_envs)]
         self.env = self.envs[0]
@@ -109,7 +111,8 @@ class ActorService:
             if not all(bool(torch.isfinite(v).all()) for v in state.values()):
                 raise BadMessage("non_finite", "policy weights")
             sc = self.cfg.sac
-            self.np_policy = NumpyPolicy(state, sc.log_std_min, sc.log_std_max, seed=self.seed + int(snap.version))
+            self.np_policy = NumpyPolicy(state, sc.log_std_min, sc.log_std_max, seed=self.seed + int(snap.version),
+                                         kernel=self.policy_kernel)
         except BadMessage as e:
             self.drops.add(f"policy:{e.reason}")
             return
