@@ -63,6 +63,22 @@ def bare_loop(task: str, seed: int, per_env: list[list[np.ndarray]], policy=None
     return steps / (time.perf_counter() - t), (time.process_time() - c) / steps
 
 
+def policy_call_us(policies: dict[str, NumpyPolicy], rows: int, calls: int, rounds: int = 5) -> dict[str, float]:
+    """Thread CPU microseconds a ``sample`` call on ``rows`` observations, per policy: the median of
+    ``rounds`` interleaved rounds (thread time: hardly moved by other processes taking the core)."""
+    obs = np.random.default_rng(0).standard_normal((rows, 39)).astype(np.float32)
+    times: dict[str, list[float]] = {name: [] for name in policies}
+    for _ in range(rounds):
+        for name, pol in policies.items():
+            for _ in range(calls // 10):
+                pol.sample(obs)
+            t = time.thread_time()
+            for _ in range(calls):
+                pol.sample(obs)
+            times[name].append((time.thread_time() - t) / calls * 1e6)
+    return {name: float(np.median(v)) for name, v in times.items()}
+
+
 def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a live process, all its threads (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -166,6 +182,8 @@ def main() -> None:
         rates.append(rate)
         bases.append(base)
         cpu_ratios.append(cpu_bare / cpu_actor)
+    call_us = policy_call_us({kernel: policy, "numpy": numpy_policy} if kernel != "numpy" else {"numpy": policy},
+                             args.num_envs, 500 if args.quick else 3000)
     rate, base, floor = float(np.median(rates)), float(np.median(bases)), float(np.median(floors))
     numpy_floor = float(np.median(numpy_floors))
     cpu_ratio = float(np.median(cpu_ratios))
@@ -175,13 +193,15 @@ def main() -> None:
           f"call a step): {rate:.0f} steps/s ({steps} steps published, physics recorded); "
           f"CPU a step: ratio {cpu_ratio:.2f}; bare loop + the same policy calls: {floor:.0f} steps/s "
           f"({floor / base:.2f} of bare: acting with the network, before any bookkeeping; policy kernel "
-          f"{kernel}; through numpy {numpy_floor:.0f} steps/s, {numpy_floor / base:.2f})")
+          f"{kernel}; through numpy {numpy_floor:.0f} steps/s, {numpy_floor / base:.2f}); one policy call on "
+          f"{args.num_envs} rows: " + ", ".join(f"{k} {v:.1f} us" for k, v in call_us.items()))
     emit({"bench": "actor", "task": args.task, "bare_steps_per_s": base, "actor_steps_per_s": rate,
           "steps": steps, "repeats": len(rates), "num_envs": args.num_envs, "ratio": rate / base,
           "ratios": [r / b for r, b in zip(rates, bases, strict=True)], "cpu_ratio": cpu_ratio,
           "bare_with_policy_steps_per_s": floor, "policy_floor_ratio": floor / base,
           "ratio_to_policy_floor": rate / floor, "policy_kernel": kernel,
-          "bare_with_numpy_policy_steps_per_s": numpy_floor, "numpy_policy_floor_ratio": numpy_floor / base})
+          "bare_with_numpy_policy_steps_per_s": numpy_floor, "numpy_policy_floor_ratio": numpy_floor / base,
+          "policy_call_us": call_us})
 
 
 if __name__ == "__main__":
