@@ -108,3 +108,14 @@ def test_the_build_is_cached_per_machine_and_an_actor_without_a_compiler_stops_n
     assert r.returncode == 2, r.stderr[-1500:]
     assert "actor.policy_kernel" in r.stderr and "/nonexistent/cc" in r.stderr
     assert json.loads((tmp_path / "run" / "config" / "actor-0.json").read_text())["actor"]["policy_kernel"] == "native"
+
+
+def test_a_cache_directory_others_can_write_to_is_passed_over(tmp_path, monkeypatch):
+    shared = tmp_path / "shared" / "native"
+    shared.mkdir(parents=True)
+    shared.chmod(0o777)  # anyone could plant a library here
+    monkeypatch.setenv("TREND_CACHE_DIR", str(tmp_path / "shared"))
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert native_policy._cache_dir() == tmp_path / "home" / ".cache" / "trend" / "native"
+    (tmp_path / "shared" / "native").chmod(0o700)
+    assert native_policy._cache_dir() == shared

@@ -9,7 +9,8 @@ head in the same call (`native/policy.c` says how). Where no compiler works it i
 
 The build is cached by the hash of the source, the compiler, its flags and the CPU (``-march=native``
 code is only valid on the CPU it was built for), in ``$TREND_CACHE_DIR`` (default
-``~/.cache/trend``), else the temp directory.
+``~/.cache/trend``), else the temp directory; only a directory that is ours and writable by no one else
+(a library loaded from it runs as us).
 """
 
 from __future__ import annotations
@@ -45,6 +46,12 @@ def _cpu_id() -> str:
         return f"{platform.machine()} {platform.processor()}"
 
 
+def _private(d: Path) -> bool:
+    """Ours and writable by nobody else: a library loaded from here runs as us."""
+    st = d.stat()
+    return (not hasattr(os, "getuid") or st.st_uid == os.getuid()) and not st.st_mode & 0o022
+
+
 def _cache_dir() -> Path:
     for d in (os.environ.get("TREND_CACHE_DIR"), Path.home() / ".cache" / "trend",
               Path(tempfile.gettempdir()) / f"trend-{os.getuid() if hasattr(os, 'getuid') else 'user'}"):
@@ -52,12 +59,12 @@ def _cache_dir() -> Path:
             continue
         d = Path(d) / "native"
         try:
-            d.mkdir(parents=True, exist_ok=True)
-            if os.access(d, os.W_OK):
+            d.mkdir(mode=0o700, parents=True, exist_ok=True)
+            if os.access(d, os.W_OK) and _private(d):
                 return d
         except OSError:
             continue
-    raise OSError("no writable cache directory (set TREND_CACHE_DIR)")
+    raise OSError("no private writable cache directory (set TREND_CACHE_DIR)")
 
 
 def _command(cc: str, flags: list[str], out: Path) -> list[str]:
