@@ -59,6 +59,11 @@ def test_it_draws_the_numpy_path_s_noise_and_repeats_its_own_bits():
     first = a.mean_action(obs)
     a.sample(obs[:2])  # another row count between: its own buffers, the 4-row answer unchanged
     np.testing.assert_array_equal(a.mean_action(obs), first)
+    # a row's bits do not depend on its batch: rows in a 4-row block, left over, or alone agree
+    five = np.concatenate([obs, obs[2:3]])
+    alone = [a.mean_action(o) for o in five]
+    np.testing.assert_array_equal(a.mean_action(five), np.stack(alone))
+    np.testing.assert_array_equal(a.mean_action(five)[4], a.mean_action(five)[2])
     with pytest.raises(ValueError, match="noise"):
         a.sample(obs, np.zeros((3, 4), np.float32))
     with pytest.raises(ValueError, match="kernel"):

@@ -31,7 +31,7 @@ import numpy as np
 from trend_core.config import ConfigError
 
 SOURCE = Path(__file__).parent / "native" / "policy.c"
-ROWS, COLS = 4, 16  # the kernel's block: rows computed together, output columns per block
+COLS = 16  # the kernel's block of output columns: layer widths are padded to a multiple
 MODE_RAW, MODE_MEAN, MODE_SAMPLE = 0, 1, 2
 _FLAGS = (["-O3", "-march=native"], ["-O3"])  # -march=native first; some compilers/targets lack it
 
@@ -145,7 +145,7 @@ class _Net(ctypes.Structure):  # struct trend_net
 
 
 class _Rows(ctypes.Structure):  # struct trend_rows
-    _fields_ = [("M_pad", ctypes.c_int), ("rows", ctypes.c_int), ("x", ctypes.c_void_p), ("h0", ctypes.c_void_p),
+    _fields_ = [("M", ctypes.c_int), ("rows", ctypes.c_int), ("x", ctypes.c_void_p), ("h0", ctypes.c_void_p),
                 ("h1", ctypes.c_void_p), ("out", ctypes.c_void_p)]
 
 
@@ -183,7 +183,7 @@ class NativeForward:
         self._rows: dict[int, tuple] = {}
 
     def _buffers(self, rows: int) -> tuple:
-        m = _up(rows, ROWS)
+        m = rows
         arrays = (np.zeros((m, self.obs_dim), np.float32), np.zeros((m, self.widest), np.float32),
                   np.zeros((m, self.widest), np.float32), np.zeros((rows, 2 * self.act_dim), np.float32))
         st = _Rows(m, rows, *[a.ctypes.data for a in arrays])

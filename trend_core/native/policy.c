@@ -10,8 +10,7 @@
  *
  * Layout (prepared by the Python side): layer l's weights are (K_l, N_l) row-major, N_l padded with zero
  * columns to a multiple of 16 and K_l = N_{l-1} (the padded width of the layer before; the first layer's
- * K is the observation size); biases are padded with zeros, so padded units stay 0 through ReLU. Row
- * buffers hold a multiple of 4 rows (extra rows are zeros and their results ignored).
+ * K is the observation size); biases are padded with zeros, so padded units stay 0 through ReLU.
  */
 #include <math.h>
 #include <stddef.h>
@@ -24,11 +23,49 @@ typedef int v8i __attribute__((vector_size(32)));
 #define COLS 16
 #define RELU(v) ((v) = (v8)((v8i)(v) & ((v) > zero)))
 
-/* out[m, n] = b[n] + sum_k x[m, k] w[k, n], for m < M (a multiple of ROWS) and n < N (of COLS). */
+/* One row: out[n] = b[n] + sum_k x[k] w[k, n], 64 columns at a time (8 independent accumulators keep
+ * the FMA units busy where 4 rows would), then 16. Each output is summed in the same order as in the
+ * 4-row blocks below (from the bias, k ascending, one FMA each), so a row's result does not depend on
+ * which path computed it. */
+static void dense_row(const float *restrict x, int K, const float *restrict w, const float *restrict b, int N,
+                      float *restrict out, int relu) {
+    const v8 zero = {0};
+    int n0 = 0;
+    for (; n0 + 64 <= N; n0 += 64) {
+        v8 a[8];
+        for (int j = 0; j < 8; j++) a[j] = *(const v8u *)(b + n0 + 8 * j);
+        for (int k = 0; k < K; k++) {
+            const float *wk = w + (size_t)k * N + n0;
+            const v8 s = zero + x[k];
+            for (int j = 0; j < 8; j++) a[j] += s * *(const v8u *)(wk + 8 * j);
+        }
+        for (int j = 0; j < 8; j++) {
+            if (relu) RELU(a[j]);
+            *(v8u *)(out + n0 + 8 * j) = a[j];
+        }
+    }
+    for (; n0 < N; n0 += COLS) {
+        v8 a0 = *(const v8u *)(b + n0), a1 = *(const v8u *)(b + n0 + 8);
+        for (int k = 0; k < K; k++) {
+            const float *wk = w + (size_t)k * N + n0;
+            const v8 s = zero + x[k];
+            a0 += s * *(const v8u *)wk;
+            a1 += s * *(const v8u *)(wk + 8);
+        }
+        if (relu) { RELU(a0); RELU(a1); }
+        *(v8u *)(out + n0) = a0;
+        *(v8u *)(out + n0 + 8) = a1;
+    }
+}
+
+/* out[m, n] = b[n] + sum_k x[m, k] w[k, n], for m < M and n < N (a multiple of COLS): blocks of ROWS
+ * rows, the last M % ROWS rows one at a time. */
 static void dense(const float *restrict x, int M, int K, const float *restrict w, const float *restrict b,
                   int N, float *restrict out, int relu) {
     const v8 zero = {0};
-    for (int m0 = 0; m0 < M; m0 += ROWS) {
+    const int full = M - M % ROWS;
+    for (int m = full; m < M; m++) dense_row(x + (size_t)m * K, K, w, b, N, out + (size_t)m * N, relu);
+    for (int m0 = 0; m0 < full; m0 += ROWS) {
         const float *x0 = x + (size_t)m0 * K, *x1 = x0 + K, *x2 = x1 + K, *x3 = x2 + K;
         for (int n0 = 0; n0 < N; n0 += COLS) {
             const v8 b0 = *(const v8u *)(b + n0), b1 = *(const v8u *)(b + n0 + 8);
@@ -63,10 +100,10 @@ struct trend_net {
     float log_std_min, log_std_max;
 };
 
-/* One row count's buffers: x (M_pad rows, the first `rows` the caller's), the ping-pong hidden
- * buffers h0, h1 (M_pad rows of the widest layer) and out (rows x act_dim, or 2 act_dim for mode 0). */
+/* One row count's buffers: x (M rows, the first `rows` the caller's), the ping-pong hidden buffers
+ * h0, h1 (M rows of the widest layer) and out (rows x act_dim, or 2 act_dim for mode 0). */
 struct trend_rows {
-    int M_pad, rows;
+    int M, rows;
     float *x, *h0, *h1, *out;
 };
 
@@ -78,12 +115,12 @@ struct trend_rows {
 int trend_policy(const struct trend_net *net, const struct trend_rows *c, const float *noise, int mode) {
     const int L = net->L, act_dim = net->act_dim;
     const int *dims = net->dims;
-    if (c->M_pad % ROWS || c->rows > c->M_pad || act_dim < 1 || 2 * act_dim > dims[L]) return -1;
+    if (c->rows > c->M || act_dim < 1 || 2 * act_dim > dims[L]) return -1;
     for (int l = 1; l <= L; l++) if (dims[l] % COLS) return -1;
     const float *h = c->x;
     float *bufs[2] = {c->h0, c->h1};
     for (int l = 0; l < L; l++) {
-        dense(h, c->M_pad, dims[l], net->w[l], net->b[l], dims[l + 1], bufs[l & 1], l < L - 1);
+        dense(h, c->M, dims[l], net->w[l], net->b[l], dims[l + 1], bufs[l & 1], l < L - 1);
         h = bufs[l & 1];
     }
     const int N = dims[L];
