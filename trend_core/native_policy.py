@@ -99,9 +99,9 @@ def load() -> tuple[ctypes._CFuncPtr | None, str]:
         cache = _cache_dir()
     except (OSError, subprocess.TimeoutExpired) as e:
         return None, str(e)
-    errors = []
+    errors, source = [], SOURCE.read_text()
     for flags in _FLAGS:
-        recipe = [SOURCE.read_text(), version, *_command(cc, flags, Path("out")), _cpu_id()]
+        recipe = [source, version, *_command(cc, flags, Path("out")), _cpu_id()]
         key = hashlib.sha256("\0".join(recipe).encode()).hexdigest()[:16]
         lib_path = cache / f"policy-{key}.so"
         if not lib_path.exists():
@@ -145,8 +145,8 @@ class _Net(ctypes.Structure):  # struct trend_net
 
 
 class _Rows(ctypes.Structure):  # struct trend_rows
-    _fields_ = [("M", ctypes.c_int), ("rows", ctypes.c_int), ("x", ctypes.c_void_p), ("h0", ctypes.c_void_p),
-                ("h1", ctypes.c_void_p), ("out", ctypes.c_void_p)]
+    _fields_ = [("rows", ctypes.c_int), ("x", ctypes.c_void_p), ("h0", ctypes.c_void_p), ("h1", ctypes.c_void_p),
+                ("out", ctypes.c_void_p)]
 
 
 class NativeForward:
@@ -183,10 +183,9 @@ class NativeForward:
         self._rows: dict[int, tuple] = {}
 
     def _buffers(self, rows: int) -> tuple:
-        m = rows
-        arrays = (np.zeros((m, self.obs_dim), np.float32), np.zeros((m, self.widest), np.float32),
-                  np.zeros((m, self.widest), np.float32), np.zeros((rows, 2 * self.act_dim), np.float32))
-        st = _Rows(m, rows, *[a.ctypes.data for a in arrays])
+        arrays = (np.zeros((rows, self.obs_dim), np.float32), np.zeros((rows, self.widest), np.float32),
+                  np.zeros((rows, self.widest), np.float32), np.zeros((rows, 2 * self.act_dim), np.float32))
+        st = _Rows(rows, *[a.ctypes.data for a in arrays])
         out = arrays[3]
         views = {MODE_RAW: out, MODE_MEAN: out.reshape(-1)[: rows * self.act_dim].reshape(rows, self.act_dim)}
         views[MODE_SAMPLE] = views[MODE_MEAN]
@@ -200,7 +199,7 @@ class NativeForward:
         rows = 1 if x.ndim == 1 else x.shape[0]
         entry = self._rows.get(rows) or self._buffers(rows)
         _, _, rows_ptr, xin, views = entry
-        xin[:rows] = x
+        xin[...] = x
         nptr = None
         if mode == MODE_SAMPLE:
             noise = np.ascontiguousarray(noise, np.float32)

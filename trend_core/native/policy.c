@@ -100,14 +100,14 @@ struct trend_net {
     float log_std_min, log_std_max;
 };
 
-/* One row count's buffers: x (M rows, the first `rows` the caller's), the ping-pong hidden buffers
- * h0, h1 (M rows of the widest layer) and out (rows x act_dim, or 2 act_dim for mode 0). */
+/* One row count's buffers: x (rows x obs_dim), the ping-pong hidden buffers h0, h1 (rows of the
+ * widest layer) and out (rows x act_dim, or 2 act_dim for mode 0). */
 struct trend_rows {
-    int M, rows;
+    int rows;
     float *x, *h0, *h1, *out;
 };
 
-/* Runs the layers on c->x and writes, for the first c->rows rows, c->out[r, :] per mode:
+/* Runs the layers on c->x and writes, for each of its c->rows rows, c->out[r, :] per mode:
  *   0: mu (act_dim) then log_std (act_dim), log_std squashed into [log_std_min, log_std_max];
  *   1: tanh(mu), the deterministic action;
  *   2: tanh(mu + exp(log_std) * noise[r, :]), a sampled action.
@@ -115,12 +115,12 @@ struct trend_rows {
 int trend_policy(const struct trend_net *net, const struct trend_rows *c, const float *noise, int mode) {
     const int L = net->L, act_dim = net->act_dim;
     const int *dims = net->dims;
-    if (c->rows > c->M || act_dim < 1 || 2 * act_dim > dims[L]) return -1;
+    if (act_dim < 1 || 2 * act_dim > dims[L]) return -1;
     for (int l = 1; l <= L; l++) if (dims[l] % COLS) return -1;
     const float *h = c->x;
     float *bufs[2] = {c->h0, c->h1};
     for (int l = 0; l < L; l++) {
-        dense(h, c->M, dims[l], net->w[l], net->b[l], dims[l + 1], bufs[l & 1], l < L - 1);
+        dense(h, c->rows, dims[l], net->w[l], net->b[l], dims[l + 1], bufs[l & 1], l < L - 1);
         h = bufs[l & 1];
     }
     const int N = dims[L];
