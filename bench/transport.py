@@ -67,7 +67,7 @@ def fifo_subscriber(endpoint: str, n: int, ready, result) -> None:
         sub.undeclare()
 
 
-def subscriber(endpoint: str, n: int, decode: bool, ready, result) -> None:
+def subscriber(endpoint: str, n: int, decode: bool, native: bool | None, ready, result) -> None:
     import queue
 
     import zenoh
@@ -96,7 +96,7 @@ def subscriber(endpoint: str, n: int, decode: bool, ready, result) -> None:
                         break
             if decode:  # exactly what the learner does with them (physics checked and forwarded, not decoded)
                 for c in range(0, len(batch), DECODE_BATCH):
-                    for _m, seg in decode_segments(batch[c:c + DECODE_BATCH], "bench", 39, 4, 50):
+                    for _m, seg in decode_segments(batch[c:c + DECODE_BATCH], "bench", 39, 4, 50, native=native):
                         assert not isinstance(seg, BadMessage), seg
             got += len(batch)
         result.put((got - 1) / (time.perf_counter() - t0))
@@ -120,17 +120,18 @@ def publisher(endpoint: str, n: int, encode: bool) -> None:
         time.sleep(0.5)
 
 
-def codec_costs(reps: int = 3000) -> tuple[int, float, float, float]:
+def codec_costs(reps: int = 3000) -> tuple[int, float, float, float, float | None]:
     """The encoded segment's size in bytes, the seconds to encode it, and to parse and validate it one
-    at a time (``decode_segment``) and ``DECODE_BATCH`` at a time (``decode_segments``, what the
-    learner and the subscriber above run), each over the same 200 distinct payloads (as they arrive:
-    not one message decoded again and again from cache), the median of five timed passes after a
-    warm-up."""
+    at a time (``decode_segment``), ``DECODE_BATCH`` at a time in Python (``decode_segments(...,
+    native=False)``) and through the compiled scan (``native=True``, what the learner and the
+    subscriber above run where it builds; None where it does not), each over the same 200 distinct
+    payloads (as they arrive: not one message decoded again and again from cache), the median of
+    five timed passes after a warm-up, the decoders interleaved pass by pass."""
     from services.bus import trend_pb2 as pb
-    from services.bus.codec import DECODE_BATCH, decode_segment, decode_segments, encode_segment, parse
+    from services.bus.codec import DECODE_BATCH, decode_segment, decode_segments, encode_segment, native_scan, parse
     from services.heap import keep_freed_heap
 
-    keep_freed_heap()  # as the learner service does (both decoders timed below run with it)
+    keep_freed_heap()  # as the learner service does (the decoders timed below run with it)
     rng = np.random.default_rng(0)
     seg = make_segment(rng)
     raws = [encode_segment(make_segment(rng), "bench", "hammer-v3", seq=i).SerializeToString() for i in range(200)]
@@ -145,30 +146,37 @@ def codec_costs(reps: int = 3000) -> tuple[int, float, float, float]:
 
     def dec_batch() -> None:
         for c in range(0, len(raws), DECODE_BATCH):
-            decode_segments(raws[c:c + DECODE_BATCH], "bench", 39, 4, 50)
+            decode_segments(raws[c:c + DECODE_BATCH], "bench", 39, 4, 50, native=False)
 
-    out = []
+    def dec_native() -> None:
+        for c in range(0, len(raws), DECODE_BATCH):
+            decode_segments(raws[c:c + DECODE_BATCH], "bench", 39, 4, 50, native=True)
+
+    fns = [enc, dec, dec_batch] + ([dec_native] if native_scan()[0] is not None else [])
     passes = max(1, reps // len(raws))
-    for f in (enc, dec, dec_batch):
+    timed: list[list[float]] = [[] for _ in fns]
+    for f in fns:
         f()
-        timed = []
-        for _ in range(5):
+    for _ in range(5):
+        for f, ts in zip(fns, timed, strict=True):
             t = time.perf_counter()
             for _ in range(passes):
                 f()
-            timed.append((time.perf_counter() - t) / (passes * len(raws)))
-        out.append(float(np.median(timed)))
-    return len(raws[0]), out[0], out[1], out[2]
+            ts.append((time.perf_counter() - t) / (passes * len(raws)))
+    out = [float(np.median(ts)) for ts in timed]
+    return len(raws[0]), out[0], out[1], out[2], out[3] if len(out) > 3 else None
 
 
 def run(n: int, mode: str, port: int) -> float:
-    """Segments/s at the subscriber: ``mode`` "ours", "raw" (Zenoh's FIFO channel) or
-    "raw_callback" (our receive path, no codec)."""
+    """Segments/s at the subscriber: ``mode`` "ours" (the learner's decoder: the native scan where it
+    builds), "ours_python" (the Python decoder), "raw" (Zenoh's FIFO channel) or "raw_callback" (our
+    receive path, no codec)."""
     ctx = mp.get_context("spawn")  # open Zenoh sessions after the fork, never before
     ready, result = ctx.Event(), ctx.Queue()
     ep = f"tcp/127.0.0.1:{port}"
-    ours = mode == "ours"
-    target, args = (fifo_subscriber, (ep, n)) if mode == "raw" else (subscriber, (ep, n, ours))
+    ours = mode.startswith("ours")
+    native = False if mode == "ours_python" else None
+    target, args = (fifo_subscriber, (ep, n)) if mode == "raw" else (subscriber, (ep, n, ours, native))
     sub = ctx.Process(target=target, args=(*args, ready, result))
     sub.start()
     ready.wait(30)
@@ -195,23 +203,37 @@ def main() -> None:
             s.bind(("127.0.0.1", 0))
             return s.getsockname()[1]
 
-    raw, raw_cb, ours = [], [], []
-    for _ in range(reps):  # interleaved, so drift in machine load hits all three alike
+    from services.bus.codec import native_scan
+
+    scan = native_scan()[0] is not None
+    raw, raw_cb, ours, ours_py = [], [], [], []
+    for _ in range(reps):  # interleaved, so drift in machine load hits all alike
         raw.append(run(n, "raw", port()))
         raw_cb.append(run(n, "raw_callback", port()))
         ours.append(run(n, "ours", port()))
+        if scan:  # the Python decoder beside it: what the scan changed, in the same run
+            ours_py.append(run(n, "ours_python", port()))
     r, rc, o = float(np.median(raw)), float(np.median(raw_cb)), float(np.median(ours))
-    size, enc, dec, dec_batch = codec_costs(1000 if args.quick else 5000)
-    decode_bound = (1 / r) / (1 / r + dec_batch)
+    size, enc, dec, dec_batch, dec_native = codec_costs(1000 if args.quick else 5000)
+    used = dec_native if dec_native is not None else dec_batch  # what the subscriber ran
+    decode_bound = (1 / r) / (1 / r + used)
+    native = f", {dec_native * 1e6:.1f} us through the native scan" if dec_native is not None else " (no native scan)"
     print(f"segment {size} bytes: raw zenoh {r:.0f} msg/s (FIFO channel; {rc:.0f} through a callback and a queue), "
           f"our bus (encode + validate) {o:.0f} msg/s (ratio {o / r:.2f}; {o / rc:.2f} of the callback raw); alone: "
-          f"encode {enc * 1e6:.1f} us, parse + validate {dec * 1e6:.1f} us ({dec_batch * 1e6:.1f} us in batches of "
-          f"16), so decoding alone would allow {decode_bound:.2f} of raw")
+          f"encode {enc * 1e6:.1f} us, parse + validate {dec * 1e6:.1f} us ({dec_batch * 1e6:.1f} us in Python batches "
+          f"of 16{native}), so decoding alone would allow {decode_bound:.2f} of raw")
+    py_ratios = [b / a for a, b in zip(raw, ours_py, strict=False)]
+    if scan:
+        print(f"our bus with the Python decoder: {np.median(ours_py):.0f} msg/s (ratio {np.median(py_ratios):.2f})")
     emit({"bench": "transport", "segment_bytes": size, "raw_msgs_per_s": r, "raw_callback_msgs_per_s": rc,
           "bus_msgs_per_s": o, "ratio": o / r, "ratio_callback": o / rc,
           "ratios": [b / a for a, b in zip(raw, ours, strict=True)],
           "ratios_callback": [b / a for a, b in zip(raw_cb, ours, strict=True)], "encode_us": enc * 1e6,
-          "decode_us": dec * 1e6, "decode_batch_us": dec_batch * 1e6, "decode_bound_ratio": decode_bound,
+          "decode_us": dec * 1e6, "decode_batch_us": dec_batch * 1e6,
+          "decode_native_us": None if dec_native is None else dec_native * 1e6, "native_scan": dec_native is not None,
+          "decode_bound_ratio": decode_bound,
+          "bus_python_msgs_per_s": float(np.median(ours_py)) if scan else None,
+          "ratio_python": float(np.median(py_ratios)) if scan else None, "ratios_python": py_ratios,
           "segments": n, "repeats": reps})
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.bus import trend_pb2 as pb
+from services.bus.codec import BadMessage, SegmentHeader, parse
 from trend_core.reward_training import PreferenceDataset
 from trend_core.segments import Segment
 
@@ -25,3 +27,25 @@ def labelled_pairs(n: int, obs_dim: int, act_dim: int, h: int, seed: int = 0) ->
     y = (obs[:, 1, :, 0].sum(1) > obs[:, 0, :, 0].sum(1)).astype(np.float32)
     d.add(obs, act, y, y)
     return d
+
+
+def same_decode_result(a: Segment | BadMessage, b: Segment | BadMessage) -> bool:
+    """Two decode results (Segment or BadMessage) are the same result; ``b``'s arrays writable."""
+    if isinstance(a, BadMessage) or isinstance(b, BadMessage):
+        return type(a) is type(b) and (a.reason, str(a)) == (b.reason, str(b))
+    arrays = ("obs", "actions", "rewards", "successes", "terminals")
+    return (all(getattr(a, k).dtype == getattr(b, k).dtype and np.array_equal(getattr(a, k), getattr(b, k))
+                and getattr(b, k).shape == getattr(a, k).shape and getattr(b, k).flags.writeable for k in arrays)
+            and (a.actor, a.episode, a.t0, a.policy_version) == (b.actor, b.episode, b.t0, b.policy_version)
+            and (a.physics is None) == (b.physics is None)
+            and (a.physics is None or parse(pb.Physics, a.physics.serialized())
+                 == parse(pb.Physics, b.physics.serialized())))
+
+
+def same_message(m: pb.Segment | SegmentHeader, payload: bytes) -> bool:
+    """``m`` (a parsed message, or the native scan's header) says what ``payload`` says."""
+    want = parse(pb.Segment, payload)
+    if isinstance(m, SegmentHeader):
+        return m == SegmentHeader(want.run, want.actor, want.task, want.episode, want.t0, want.policy_version,
+                                  want.seq, want.episode_end)
+    return m.SerializeToString() == want.SerializeToString()

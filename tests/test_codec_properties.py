@@ -22,8 +22,10 @@ from services.bus.codec import (
     encode_array,
     encode_segment,
     label_to_y,
+    native_scan,
     parse,
 )
+from tests.segment_helpers import same_decode_result, same_message
 from trend_core.segments import Segment, SegmentPhysics
 from trend_core.teacher import NO_PREFERENCE
 
@@ -152,18 +154,6 @@ def test_damaged_segment_bytes_decode_or_raise_bad_message(payload):
     assert np.abs(seg.actions).max(initial=0) <= 1 + 1e-6
 
 
-def _same(a, b) -> bool:
-    """Two decode results (Segment or BadMessage) are the same result."""
-    if isinstance(a, BadMessage) or isinstance(b, BadMessage):
-        return type(a) is type(b) and (a.reason, str(a)) == (b.reason, str(b))
-    arrays = ("obs", "actions", "rewards", "successes", "terminals")
-    return (all(getattr(a, k).dtype == getattr(b, k).dtype and np.array_equal(getattr(a, k), getattr(b, k))
-                and getattr(b, k).flags.writeable for k in arrays)
-            and (a.actor, a.episode, a.t0, a.policy_version) == (b.actor, b.episode, b.t0, b.policy_version)
-            and (a.physics is None) == (b.physics is None)
-            and (a.physics is None or a.physics.payload.SerializeToString() == b.physics.payload.SerializeToString()))
-
-
 @st.composite
 def segment_batches(draw) -> tuple[list[bytes], int | None, int | None]:
     """A learner's drain: well-formed segments (several of one layout), some damaged, some carrying
@@ -201,23 +191,30 @@ def segment_batches(draw) -> tuple[list[bytes], int | None, int | None]:
     return out, *dims
 
 
+# the Python decoder, and the compiled scan where it builds (each must give the one-by-one result)
+NATIVE = [False, pytest.param(True, marks=pytest.mark.skipif(native_scan()[0] is None,
+                                                             reason="no C compiler for the native segment scan"))]
+
+
+@pytest.mark.parametrize("native", NATIVE, ids=["python", "native"])
 @SETTINGS
-@given(segment_batches())
-def test_a_batch_decodes_exactly_as_its_segments_do_one_by_one(batch):
+@given(batch=segment_batches())
+def test_a_batch_decodes_exactly_as_its_segments_do_one_by_one(native, batch):
     payloads, obs_dim, act_dim = batch
-    got = decode_segments(payloads, RUN, obs_dim, act_dim, task=TASK)
+    got = decode_segments(payloads, RUN, obs_dim, act_dim, task=TASK, native=native)
     assert len(got) == len(payloads)
     for payload, (m, result) in zip(payloads, got, strict=True):
         try:
             want = decode_segment(parse(pb.Segment, payload), RUN, obs_dim, act_dim, task=TASK, physics=False)
         except BadMessage as e:
             want = e
-        assert _same(want, result)
+        assert same_decode_result(want, result)
         if not isinstance(result, BadMessage):
-            assert m is not None and m.SerializeToString() == parse(pb.Segment, payload).SerializeToString()
+            assert m is not None and same_message(m, payload)
 
 
-def test_a_batch_with_one_bad_segment_still_delivers_the_others():
+@pytest.mark.parametrize("native", NATIVE, ids=["python", "native"])
+def test_a_batch_with_one_bad_segment_still_delivers_the_others(native):
     rng = np.random.default_rng(0)
     segs = [Segment(rng.standard_normal((5, 3)).astype(np.float32), rng.uniform(-1, 1, (4, 2)).astype(np.float32),
                     np.ones(4, np.float32), np.zeros(4, bool), np.zeros(4, bool), actor=f"a{i}") for i in range(4)]
@@ -227,7 +224,7 @@ def test_a_batch_with_one_bad_segment_still_delivers_the_others():
     a[0] = math.inf
     m.steps.f32 = a.tobytes()
     payloads[2] = m.SerializeToString()
-    got = decode_segments(payloads, RUN, 3, 2, 4, TASK)
+    got = decode_segments(payloads, RUN, 3, 2, 4, TASK, native=native)
     assert [type(r).__name__ for _m, r in got] == ["Segment", "Segment", "BadMessage", "Segment"]
     assert got[2][1].reason == "non_finite"
     for k in (0, 1, 3):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from trend_core import native_policy
+from trend_core import native_build, native_policy
 from trend_core.config import ConfigError
 from trend_core.sac import Actor, NumpyPolicy
 
@@ -121,6 +121,6 @@ def test_a_cache_directory_others_can_write_to_is_passed_over(tmp_path, monkeypa
     shared.chmod(0o777)  # anyone could plant a library here
     monkeypatch.setenv("TREND_CACHE_DIR", str(tmp_path / "shared"))
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    assert native_policy._cache_dir() == tmp_path / "home" / ".cache" / "trend" / "native"
+    assert native_build.cache_dir() == tmp_path / "home" / ".cache" / "trend" / "native"
     (tmp_path / "shared" / "native").chmod(0o700)
-    assert native_policy._cache_dir() == shared
+    assert native_build.cache_dir() == shared

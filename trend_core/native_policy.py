@@ -7,117 +7,34 @@ Gaussian head cost a microsecond or two each. The kernel reads the weights once 
 head in the same call (`native/policy.c` says how). Where no compiler works it is not available, and
 "auto" acts through numpy instead, with a warning.
 
-The build is cached by the hash of the source, the compiler, its flags and the CPU (``-march=native``
-code is only valid on the CPU it was built for), in ``$TREND_CACHE_DIR`` (default
-``~/.cache/trend``), else the temp directory; only a directory that is ours and writable by no one else
-(a library loaded from it runs as us).
+The build and its cache: :mod:`trend_core.native_build`.
 """
 
 from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
-import os
-import platform
-import shutil
-import subprocess
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+from trend_core import native_build
 from trend_core.config import ConfigError
 
 SOURCE = Path(__file__).parent / "native" / "policy.c"
 COLS = 16  # the kernel's block of output columns: layer widths are padded to a multiple
 MODE_RAW, MODE_MEAN, MODE_SAMPLE = 0, 1, 2
-_FLAGS = (["-O3", "-march=native"], ["-O3"])  # -march=native first; some compilers/targets lack it
-
-
-def _cpu_id() -> str:
-    """What -march=native code depends on: the CPU's model and feature flags."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        keep = [ln for ln in lines if ln.split(":")[0].strip() in ("model name", "flags", "Features")]
-        return "\n".join(dict.fromkeys(keep))
-    except OSError:
-        return f"{platform.machine()} {platform.processor()}"
-
-
-def _private(d: Path) -> bool:
-    """Ours and writable by nobody else: a library loaded from here runs as us."""
-    st = d.stat()
-    return (not hasattr(os, "getuid") or st.st_uid == os.getuid()) and not st.st_mode & 0o022
-
-
-def _cache_dir() -> Path:
-    for d in (os.environ.get("TREND_CACHE_DIR"), Path.home() / ".cache" / "trend",
-              Path(tempfile.gettempdir()) / f"trend-{os.getuid() if hasattr(os, 'getuid') else 'user'}"):
-        if not d:
-            continue
-        d = Path(d) / "native"
-        try:
-            d.mkdir(mode=0o700, parents=True, exist_ok=True)
-            if os.access(d, os.W_OK) and _private(d):
-                return d
-        except OSError:
-            continue
-    raise OSError("no private writable cache directory (set TREND_CACHE_DIR)")
-
-
-def _command(cc: str, flags: list[str], out: Path) -> list[str]:
-    # -ffp-contract=fast: multiply-adds as FMA instructions (ISO C mode would turn them off)
-    return [cc, *flags, "-std=c99", "-ffp-contract=fast", "-fPIC", "-shared", "-o", str(out), str(SOURCE), "-lm"]
-
-
-def _compile(cc: str, flags: list[str], out: Path) -> str | None:
-    """Builds the shared library at ``out`` (atomically: another process may be building it too);
-    the compiler's complaint if it failed."""
-    tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
-    cmd = _command(cc, flags, tmp)
-    try:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    except (OSError, subprocess.TimeoutExpired) as e:
-        return f"{' '.join(cmd)}: {e}"
-    if r.returncode != 0:
-        tmp.unlink(missing_ok=True)
-        return f"{' '.join(cmd)}: {r.stderr.strip()[-500:]}"
-    os.replace(tmp, out)
-    return None
 
 
 @functools.cache
 def load() -> tuple[ctypes._CFuncPtr | None, str]:
     """(the kernel's entry point, "") or (None, why it is not available). Once per process."""
-    cc = os.environ.get("CC") or "cc"
-    if shutil.which(cc) is None:
-        return None, f"no C compiler ({cc!r} not found; set CC)"
-    try:
-        version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
-        cache = _cache_dir()
-    except (OSError, subprocess.TimeoutExpired) as e:
-        return None, str(e)
-    errors, source = [], SOURCE.read_text()
-    for flags in _FLAGS:
-        recipe = [source, version, *_command(cc, flags, Path("out")), _cpu_id()]
-        key = hashlib.sha256("\0".join(recipe).encode()).hexdigest()[:16]
-        lib_path = cache / f"policy-{key}.so"
-        if not lib_path.exists():
-            err = _compile(cc, flags, lib_path)
-            if err:
-                errors.append(err)
-                continue
-        try:
-            fn = ctypes.CDLL(str(lib_path)).trend_policy
-        except (OSError, AttributeError) as e:
-            errors.append(f"{lib_path}: {e}")
-            continue
+    fn, why = native_build.build(SOURCE, "trend_policy")
+    if fn is not None:
         fn.restype = ctypes.c_int
         fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
-        return fn, ""
-    return None, "; ".join(errors)
+    return fn, why
 
 
 def resolve(setting: str) -> str:

@@ -6,15 +6,22 @@ reasons and drop the message (see :class:`DropCounter`). Nothing malformed reach
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
+import sys
 import threading
+import warnings
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from services.bus import trend_pb2 as pb
+from trend_core import native_build
 from trend_core.segments import Segment, SegmentPhysics
 from trend_core.teacher import NO_PREFERENCE
 
@@ -140,7 +147,7 @@ def encode_segment(seg: Segment, run: str, task: str, seq: int = 0, episode_end:
     st.flags = _raw(seg.successes, _BOOL) + _raw(seg.terminals, _BOOL)
     if isinstance(seg.physics, RawPhysics):
         raw = seg.physics.payload
-        if isinstance(raw, bytes):
+        if isinstance(raw, bytes | memoryview):
             m.physics.ParseFromString(raw)
         else:
             m.physics.CopyFrom(raw)
@@ -180,13 +187,18 @@ def encode_segment_arrays(seg: Segment, run: str, task: str, seq: int = 0, episo
 @dataclass
 class RawPhysics:
     """Physics of a segment as received, not decoded (the learner never renders): the protobuf
-    sub-message itself, or its serialised bytes."""
+    sub-message itself, or its serialised bytes (a view into the received payload where the native
+    scan found it: no copy; like the message, which holds its whole payload's arena, it keeps the
+    payload alive)."""
 
-    payload: pb.Physics | bytes
+    payload: pb.Physics | bytes | memoryview
+
+    def serialized(self) -> bytes:
+        p = self.payload
+        return p if isinstance(p, bytes) else bytes(p) if isinstance(p, memoryview) else p.SerializeToString()
 
     def __reduce__(self):  # checkpoints pickle segments: store the bytes, not the message object
-        p = self.payload
-        return (RawPhysics, (p if isinstance(p, bytes) else p.SerializeToString(),))
+        return (RawPhysics, (self.serialized(),))
 
 
 def _sized(data: bytes, n_values: int, dtype: np.dtype, name: str) -> np.ndarray:
@@ -247,22 +259,174 @@ def decode_segment(m: pb.Segment, run: str, obs_dim: int | None = None, act_dim:
 DECODE_BATCH = 16  # segments a caller hands decode_segments at a time: few enough to stay in cache
 
 
-def decode_segments(payloads: Sequence[bytes], run: str, obs_dim: int | None = None, act_dim: int | None = None,
-                    seg_len: int | None = None, task: str | None = None,
-                    ) -> list[tuple[pb.Segment | None, Segment | BadMessage]]:
-    """Parse and check many serialised segments at once, as the learner does with what it drains:
-    for each payload its message (None if unparseable) and exactly what ``decode_segment(...,
-    physics=False)`` gives for it, the Segment or the BadMessage it raises.
+class SegmentHeader(NamedTuple):
+    """A checked segment's scalar fields, read off the wire by the native scan (which builds no
+    protobuf message): what a receiver reads of the message beside the Segment."""
 
-    Checked one at a time, a segment costs a dozen numpy calls; here the float checks run once over
-    a few segments of the same layout (a max and a min per float block, one |action| reduction) and
-    the arrays are views of one copy. Size and flag checks stay per segment (they are byte lengths).
-    A segment that fails them, or a group whose batch check fails, is decoded on its own, so that
-    each bad segment is named as ``decode_segment`` names it and the good ones still pass.
-    Callers hand it ``DECODE_BATCH`` payloads at a time (measured on the transport benchmark's
+    run: str
+    actor: str
+    task: str
+    episode: int
+    t0: int
+    policy_version: int
+    seq: int
+    episode_end: bool
+
+
+def decode_segments(payloads: Sequence[bytes], run: str, obs_dim: int | None = None, act_dim: int | None = None,
+                    seg_len: int | None = None, task: str | None = None, native: bool | None = None,
+                    ) -> list[tuple[pb.Segment | SegmentHeader | None, Segment | BadMessage]]:
+    """Parse and check many serialised segments at once, as the learner does with what it drains:
+    for each payload its message (None if unparseable; a :class:`SegmentHeader` where the native scan
+    accepted it) and exactly what ``decode_segment(..., physics=False)`` gives for it, the Segment or
+    the BadMessage it raises.
+
+    ``native`` None: through the compiled scan (`native/segment_scan.c`) where it builds, else in
+    Python (with one warning); True: the scan or RuntimeError; False: Python. The scan accepts a
+    segment in the form current senders write that passes every check, straight from its bytes (no
+    protobuf message, one copy of its float and flag blocks); every other payload is decoded here
+    one at a time, so each bad segment is named as ``decode_segment`` names it.
+
+    In Python, checked one at a time a segment costs a dozen numpy calls; here the float checks run
+    once over a few segments of the same layout (a max and a min per float block, one |action|
+    reduction) and the arrays are views of one copy. Size and flag checks stay per segment (they are
+    byte lengths). A segment that fails them, or a group whose batch check fails, is decoded on its
+    own. Callers hand it ``DECODE_BATCH`` payloads at a time (measured on the transport benchmark's
     segments: 16 at a time cost about 0.6 of one at a time, 200 at once more than 16), in a process
     whose freed heap stays mapped (``services.heap.keep_freed_heap``: without it each batch's joined
     blocks are fresh pages, and batches cost more than single segments)."""
+    if native is not False:
+        fn, why = native_scan()
+        if fn is not None:
+            return _scan_segments(fn, payloads, run, obs_dim, act_dim, seg_len, task)
+        if native:
+            raise RuntimeError(f"native segment scan unavailable: {why}")
+        _warn_python(why)
+    return _decode_segments_py(payloads, run, obs_dim, act_dim, seg_len, task)
+
+
+# ---- the native scan ------------------------------------------------------------------------
+_SCAN_SOURCE = Path(__file__).parent / "native" / "segment_scan.c"
+# struct trend_expect and the row layout of native/segment_scan.c
+(_R_OK, _R_H, _R_OD, _R_AD, _R_EPISODE, _R_T0, _R_VERSION, _R_SEQ, _R_END, _R_ACTOR_OFF, _R_ACTOR_LEN, _R_PHYS,
+ _R_PHYS_OFF, _R_PHYS_LEN, _R_F32_OUT, _R_FLAGS_OUT, _R_TASK_OFF, _R_TASK_LEN, _R_COLS) = range(19)
+
+
+class _Expect(ctypes.Structure):
+    _fields_ = [("run", ctypes.c_char_p), ("run_len", ctypes.c_int64), ("task", ctypes.c_char_p),
+                ("task_len", ctypes.c_int64), ("obs_dim", ctypes.c_int64), ("act_dim", ctypes.c_int64),
+                ("seg_len", ctypes.c_int64)]
+
+
+@functools.cache
+def native_scan() -> tuple[ctypes._CFuncPtr | None, str]:
+    """(the compiled segment scan, "") or (None, why it is not available). Once per process."""
+    if sys.byteorder != "little":
+        return None, "a big-endian host (the wire's floats are little-endian)"
+    fn, why = native_build.build(_SCAN_SOURCE, "trend_scan_segments")
+    if fn is not None:
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                       ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64]
+    return fn, why
+
+
+@functools.cache
+def _warn_python(why: str) -> None:
+    warnings.warn(f"segments are checked in Python, the native scan is unavailable ({why})", RuntimeWarning,
+                  stacklevel=3)
+
+
+@functools.lru_cache(maxsize=16)
+def _expectation(run: str, obs_dim: int | None, act_dim: int | None, seg_len: int | None, task: str | None) -> _Expect:
+    r, t = run.encode(), None if task is None else task.encode()
+    e = _Expect(r, len(r), t, 0 if t is None else len(t), *(-1 if x is None else int(x)
+                                                             for x in (obs_dim, act_dim, seg_len)))
+    e._keep = (r, t)  # the struct points into these bytes
+    return e
+
+
+def _scan_segments(fn, payloads: Sequence[bytes], run: str, obs_dim, act_dim, seg_len, task) -> list:
+    n = len(payloads)
+    if n == 0:
+        return []
+    payloads = [p if type(p) is bytes else bytes(p) for p in payloads]
+    lens = [len(p) for p in payloads]
+    size = sum(lens)  # a segment's blocks are smaller than its payload
+    rows = np.empty((n, _R_COLS), np.uint64)
+    f32, flags = np.empty(size // 4, _F4), np.empty(size // 2, np.uint8)  # the accepted segments' one copy
+    if fn(n, (ctypes.c_char_p * n)(*payloads), (ctypes.c_int64 * n)(*lens),
+          ctypes.byref(_expectation(run, obs_dim, act_dim, seg_len, task)), rows.ctypes.data, f32.ctypes.data,
+          len(f32), flags.ctypes.data, len(flags)) != _R_COLS:
+        raise RuntimeError("native segment scan: row layout differs from codec.py's")
+    out: list = [None] * n
+    accepted = []  # (index, row, actor, task)
+    for i, r in enumerate(rows.tolist()):
+        names = _names(payloads[i], r, task) if r[_R_OK] else None
+        if names is not None:
+            accepted.append((i, r, *names))
+            continue
+        try:  # not the scan's to take: decoded here, exactly as one at a time
+            m = parse(pb.Segment, payloads[i])
+        except BadMessage as e:
+            out[i] = (None, e)
+            continue
+        out[i] = (m, _one(m, run, obs_dim, act_dim, seg_len, task))
+    if not accepted:
+        return out
+    # Trimmed to what was copied (in place, before any view): the arrays keep these blocks alive in the pool.
+    *_, (_i, last, _a, _t) = accepted
+    f32.resize(last[_R_F32_OUT] + _n_f32(last), refcheck=False)
+    flags.resize(last[_R_FLAGS_OUT] + 2 * last[_R_H], refcheck=False)
+    flags = flags.view(_BOOL)
+    for (i, r, actor, seg_task), arrays in zip(accepted, _step_arrays(accepted, f32, flags), strict=True):
+        physics = None
+        if r[_R_PHYS]:  # a view into the payload (the message would have held all of it too)
+            physics = RawPhysics(memoryview(payloads[i])[r[_R_PHYS_OFF]:r[_R_PHYS_OFF] + r[_R_PHYS_LEN]])
+        out[i] = (SegmentHeader(run, actor, seg_task, r[_R_EPISODE], r[_R_T0], r[_R_VERSION], r[_R_SEQ],
+                                bool(r[_R_END])),
+                  Segment(*arrays, actor, r[_R_EPISODE], r[_R_T0], r[_R_VERSION], physics))
+    return out
+
+
+def _names(payload: bytes, r: list[int], task: str | None) -> tuple[str, str] | None:
+    """An accepted segment's actor and task, or None where they are not UTF-8 (protobuf's verdict then)."""
+    try:
+        actor = payload[r[_R_ACTOR_OFF]:r[_R_ACTOR_OFF] + r[_R_ACTOR_LEN]].decode()
+        if task is None:
+            task = payload[r[_R_TASK_OFF]:r[_R_TASK_OFF] + r[_R_TASK_LEN]].decode()
+    except UnicodeDecodeError:
+        return None
+    return actor, task
+
+
+def _n_f32(r: list[int]) -> int:
+    h, od, ad = r[_R_H], r[_R_OD], r[_R_AD]
+    return (h + 1) * od + h * ad + h
+
+
+def _step_arrays(accepted: list, f32: np.ndarray, flags: np.ndarray) -> list[tuple]:
+    """(obs, actions, rewards, successes, terminals) of each accepted segment: views of the blocks the scan
+    copied back to back."""
+    layouts = {(r[_R_H], r[_R_OD], r[_R_AD]) for _i, r, *_ in accepted}
+    if len(layouts) == 1:  # the usual drain: rows of one array per block, so each field is a row's slice
+        (h, od, ad), k = layouts.pop(), len(accepted)
+        n_obs, n_act = (h + 1) * od, h * ad
+        f, fl = f32.reshape(k, -1), flags.reshape(k, 2 * h)
+        obs, acts = f[:, :n_obs].reshape(k, h + 1, od), f[:, n_obs:n_obs + n_act].reshape(k, h, ad)
+        rews, succ, term = f[:, n_obs + n_act:], fl[:, :h], fl[:, h:]
+        return [(obs[j], acts[j], rews[j], succ[j], term[j]) for j in range(k)]
+    out = []
+    for _i, r, *_ in accepted:
+        h, od, ad, o, g = r[_R_H], r[_R_OD], r[_R_AD], r[_R_F32_OUT], r[_R_FLAGS_OUT]
+        a, b = o + (h + 1) * od, o + (h + 1) * od + h * ad
+        out.append((f32[o:a].reshape(h + 1, od), f32[a:b].reshape(h, ad), f32[b:b + h], flags[g:g + h],
+                    flags[g + h:g + 2 * h]))
+    return out
+
+
+def _decode_segments_py(payloads: Sequence[bytes], run: str, obs_dim: int | None, act_dim: int | None,
+                        seg_len: int | None, task: str | None) -> list:
     out: list = [None] * len(payloads)
     groups: dict[tuple[int, int, int], list] = {}  # layout (h, obs_dim, act_dim) -> its segments
     for i, payload in enumerate(payloads):
