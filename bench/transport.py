@@ -7,6 +7,10 @@ thread into a queue) and parses and fully validates each payload back into a Seg
 finite values, ranges) — the work the learner does per segment. Rate = segments/s at the
 subscriber; every run uses BLOCK congestion control so nothing is dropped.
 
+The subscriber decodes as the learner does: through the compiled segment scan where it builds
+(`services/bus/native/segment_scan.c`), and, interleaved with it, through the Python decoder
+(``"ratio_python"``: what the scan changes end to end, in the same run).
+
 Two raw baselines, interleaved with ours: Zenoh's own FIFO channel drained with recv/try_recv (no
 Python on Zenoh's thread; the fastest raw subscriber measured here, and the one ``"ratio"`` is
 against), and the same callback-into-a-queue receive as ours (``"ratio_callback"``: what the codec
@@ -120,15 +124,23 @@ def publisher(endpoint: str, n: int, encode: bool) -> None:
         time.sleep(0.5)
 
 
-def codec_costs(reps: int = 3000) -> tuple[int, float, float, float, float | None]:
-    """The encoded segment's size in bytes, the seconds to encode it, and to parse and validate it one
-    at a time (``decode_segment``), ``DECODE_BATCH`` at a time in Python (``decode_segments(...,
-    native=False)``) and through the compiled scan (``native=True``, what the learner and the
-    subscriber above run where it builds; None where it does not), each over the same 200 distinct
-    payloads (as they arrive: not one message decoded again and again from cache), the median of
-    five timed passes after a warm-up, the decoders interleaved pass by pass."""
+def codec_costs(reps: int = 3000) -> tuple[int, dict[str, float]]:
+    """The encoded segment's size in bytes and the seconds per segment of: encoding it as actors do
+    (``encode_segment(...).SerializeToString()``); parsing and validating it one at a time
+    (``decode_segment``), ``DECODE_BATCH`` at a time in Python (``decode_segments(..., native=False)``)
+    and through the compiled scan (``native=True``, what the learner and the subscriber above run where
+    it builds; absent where it does not). Each over the same 200 distinct payloads (as they arrive:
+    not one message decoded again and again from cache), the median of five timed passes after a
+    warm-up, interleaved pass by pass."""
     from services.bus import trend_pb2 as pb
-    from services.bus.codec import DECODE_BATCH, decode_segment, decode_segments, encode_segment, native_scan, parse
+    from services.bus.codec import (
+        DECODE_BATCH,
+        decode_segment,
+        decode_segments,
+        encode_segment,
+        native_scan,
+        parse,
+    )
     from services.heap import keep_freed_heap
 
     keep_freed_heap()  # as the learner service does (the decoders timed below run with it)
@@ -152,19 +164,20 @@ def codec_costs(reps: int = 3000) -> tuple[int, float, float, float, float | Non
         for c in range(0, len(raws), DECODE_BATCH):
             decode_segments(raws[c:c + DECODE_BATCH], "bench", 39, 4, 50, native=True)
 
-    fns = [enc, dec, dec_batch] + ([dec_native] if native_scan()[0] is not None else [])
+    fns = {"encode": enc, "decode": dec, "decode_batch": dec_batch}
+    if native_scan()[0] is not None:
+        fns["decode_native"] = dec_native
     passes = max(1, reps // len(raws))
-    timed: list[list[float]] = [[] for _ in fns]
-    for f in fns:
+    timed: dict[str, list[float]] = {k: [] for k in fns}
+    for f in fns.values():
         f()
     for _ in range(5):
-        for f, ts in zip(fns, timed, strict=True):
+        for k, f in fns.items():
             t = time.perf_counter()
             for _ in range(passes):
                 f()
-            ts.append((time.perf_counter() - t) / (passes * len(raws)))
-    out = [float(np.median(ts)) for ts in timed]
-    return len(raws[0]), out[0], out[1], out[2], out[3] if len(out) > 3 else None
+            timed[k].append((time.perf_counter() - t) / (passes * len(raws)))
+    return len(raws[0]), {k: float(np.median(ts)) for k, ts in timed.items()}
 
 
 def run(n: int, mode: str, port: int) -> float:
@@ -175,8 +188,8 @@ def run(n: int, mode: str, port: int) -> float:
     ready, result = ctx.Event(), ctx.Queue()
     ep = f"tcp/127.0.0.1:{port}"
     ours = mode.startswith("ours")
-    native = False if mode == "ours_python" else None
-    target, args = (fifo_subscriber, (ep, n)) if mode == "raw" else (subscriber, (ep, n, ours, native))
+    decoder = False if mode == "ours_python" else None  # decode_segments(native=...)
+    target, args = (fifo_subscriber, (ep, n)) if mode == "raw" else (subscriber, (ep, n, ours, decoder))
     sub = ctx.Process(target=target, args=(*args, ready, result))
     sub.start()
     ready.wait(30)
@@ -214,22 +227,26 @@ def main() -> None:
         if scan:  # the Python decoder beside it: what the scan changed, in the same run
             ours_py.append(run(n, "ours_python", port()))
     r, rc, o = float(np.median(raw)), float(np.median(raw_cb)), float(np.median(ours))
-    size, enc, dec, dec_batch, dec_native = codec_costs(1000 if args.quick else 5000)
-    used = dec_native if dec_native is not None else dec_batch  # what the subscriber ran
+    size, cost = codec_costs(1000 if args.quick else 5000)
+    dec_native = cost.get("decode_native")
+    used = dec_native if dec_native is not None else cost["decode_batch"]  # what the subscriber ran
     decode_bound = (1 / r) / (1 / r + used)
     native = f", {dec_native * 1e6:.1f} us through the native scan" if dec_native is not None else " (no native scan)"
     print(f"segment {size} bytes: raw zenoh {r:.0f} msg/s (FIFO channel; {rc:.0f} through a callback and a queue), "
           f"our bus (encode + validate) {o:.0f} msg/s (ratio {o / r:.2f}; {o / rc:.2f} of the callback raw); alone: "
-          f"encode {enc * 1e6:.1f} us, parse + validate {dec * 1e6:.1f} us ({dec_batch * 1e6:.1f} us in Python batches "
-          f"of 16{native}), so decoding alone would allow {decode_bound:.2f} of raw")
+          f"encode {cost['encode'] * 1e6:.1f} us, parse + "
+          f"validate {cost['decode'] * 1e6:.1f} us ({cost['decode_batch'] * 1e6:.1f} us in Python batches of 16"
+          f"{native}), so decoding alone would allow {decode_bound:.2f} of raw")
     py_ratios = [b / a for a, b in zip(raw, ours_py, strict=False)]
     if scan:
-        print(f"our bus with the Python decoder: {np.median(ours_py):.0f} msg/s (ratio {np.median(py_ratios):.2f})")
+        print(f"our bus with the Python decoder: {np.median(ours_py):.0f} msg/s "
+              f"(ratio {np.median(py_ratios):.2f})")
     emit({"bench": "transport", "segment_bytes": size, "raw_msgs_per_s": r, "raw_callback_msgs_per_s": rc,
           "bus_msgs_per_s": o, "ratio": o / r, "ratio_callback": o / rc,
           "ratios": [b / a for a, b in zip(raw, ours, strict=True)],
-          "ratios_callback": [b / a for a, b in zip(raw_cb, ours, strict=True)], "encode_us": enc * 1e6,
-          "decode_us": dec * 1e6, "decode_batch_us": dec_batch * 1e6,
+          "ratios_callback": [b / a for a, b in zip(raw_cb, ours, strict=True)], "encode_us": cost["encode"] * 1e6,
+          "decode_us": cost["decode"] * 1e6,
+          "decode_batch_us": cost["decode_batch"] * 1e6,
           "decode_native_us": None if dec_native is None else dec_native * 1e6, "native_scan": dec_native is not None,
           "decode_bound_ratio": decode_bound,
           "bus_python_msgs_per_s": float(np.median(ours_py)) if scan else None,

@@ -27,11 +27,13 @@ from services.bus.codec import (
     NO_PREFERENCE,
     BadMessage,
     DropCounter,
+    SegmentHeader,
     check_count,
     decode_segment,
     decode_segments,
     encode_segment,
     label_to_y,
+    native_scan,
     parse,
 )
 from services.bus.keys import Keys
@@ -105,11 +107,13 @@ class LearnerService:
     # ---- lifecycle ---------------------------------------------------------------------
     def _open(self) -> None:
         keep_freed_heap()  # the batched segment check's blocks stay in the heap (services/heap.py)
+        native_scan()  # built (or found unavailable) now, not on the first segment
         s = self.session = open_session(self.cfg.bus)
         k = self.keys
         self.seg_inbox = Inbox(s, k.segments, self.drops, maxsize=20_000)
         self.seg_backlog: collections.deque[tuple[str, bytes]] = collections.deque()
-        self.seg_ready: collections.deque[tuple[pb.Segment | None, Segment | BadMessage]] = collections.deque()
+        self.seg_ready: collections.deque[tuple[pb.Segment | SegmentHeader | None, Segment | BadMessage]] = (
+            collections.deque())
         self.label_inbox = Inbox(s, k.label_stream, self.drops)
         self.eval_inbox = Inbox(s, k.evals, self.drops)
         self.events: queue.Queue = queue.Queue()
