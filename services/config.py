@@ -79,6 +79,10 @@ class LearnerServiceConfig(_Section):
     checkpoint_every_s: float = Field(120.0, gt=0)
     credit_slack: int = Field(500, ge=0)  # env steps actors may run ahead of the update ratio
     status_every_s: float = Field(1.0, gt=0)
+    # How arriving segments are checked: "native" through services/bus/native/segment_scan.c (built
+    # with the machine's C compiler on first use; the same results as Python, in about half the time),
+    # "python" through the Python decoder only, "auto" native where it builds, else Python with a warning.
+    segment_check: Literal["auto", "native", "python"] = "auto"
 
 
 class VlmConfig(_Section):

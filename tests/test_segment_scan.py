@@ -6,14 +6,20 @@ Python decoding gives it, and the form our senders write must be taken by the sc
 
 from __future__ import annotations
 
+import json
+import os
 import pickle
 import struct
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from services.bus import codec
 from services.bus import trend_pb2 as pb
 from services.bus.codec import (
     BadMessage,
@@ -24,8 +30,10 @@ from services.bus.codec import (
     encode_segment,
     native_scan,
     parse,
+    resolve_segment_check,
 )
 from tests.segment_helpers import same_decode_result, same_message
+from trend_core.config import ConfigError
 from trend_core.segments import Segment, SegmentPhysics
 
 pytestmark = pytest.mark.skipif(native_scan()[0] is None, reason="no C compiler for the native segment scan")
@@ -228,3 +236,36 @@ def test_random_bytes_anywhere_are_judged_as_python_judges_them(junk, at):
     at = min(at, len(payload))
     judged_alike(payload[:at] + junk + payload[at:])
     judged_alike(junk)
+
+
+# ---- the learner's setting ----------------------------------------------------------------------
+def test_the_learner_checks_segments_as_learner_segment_check_says(monkeypatch):
+    assert resolve_segment_check("auto") is True and resolve_segment_check("native") is True
+    assert resolve_segment_check("python") is False
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    codec.native_scan.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match="checked in Python"):
+            assert resolve_segment_check("auto") is False
+        with pytest.raises(ConfigError, match="learner.segment_check") as e:
+            resolve_segment_check("native")
+        assert "/nonexistent/cc" in str(e.value)
+        assert resolve_segment_check("python") is False
+    finally:
+        monkeypatch.undo()
+        codec.native_scan.cache_clear()
+    assert native_scan()[0] is not None
+
+
+def test_a_learner_told_to_use_the_scan_where_none_builds_stops_naming_the_key(tmp_path):
+    conf = tmp_path / "c.toml"
+    conf.write_text('run = "k"\n')
+    env = {**os.environ, "TREND_CACHE_DIR": str(tmp_path / "cache"), "CC": "/nonexistent/cc",
+           "TREND_LEARNER__SEGMENT_CHECK": "native"}
+    r = subprocess.run([sys.executable, "-m", "services.cli", "learner", "-c", str(conf), "--run-dir",
+                        str(tmp_path / "run"), "--steps", "10"], cwd=Path(__file__).parents[1], env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr[-1500:]
+    assert "learner.segment_check" in r.stderr and "/nonexistent/cc" in r.stderr
+    effective = json.loads((tmp_path / "run" / "config" / "learner.json").read_text())
+    assert effective["learner"]["segment_check"] == "native"

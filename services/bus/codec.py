@@ -22,6 +22,7 @@ import numpy as np
 
 from services.bus import trend_pb2 as pb
 from trend_core import native_build
+from trend_core.config import ConfigError
 from trend_core.segments import Segment, SegmentPhysics
 from trend_core.teacher import NO_PREFERENCE
 
@@ -329,6 +330,20 @@ def native_scan() -> tuple[ctypes._CFuncPtr | None, str]:
         fn.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                        ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64]
     return fn, why
+
+
+def resolve_segment_check(setting: str) -> bool:
+    """``learner.segment_check`` as ``decode_segments``' ``native``: "python" False; "native" True,
+    or a configuration error where the scan cannot be built; "auto" whether it builds (with a warning
+    where it does not)."""
+    if setting == "python":
+        return False
+    fn, why = native_scan()
+    if fn is None and setting == "native":
+        raise ConfigError(f"learner.segment_check = 'native' but the segment scan cannot be built here: {why}")
+    if fn is None:
+        _warn_python(why)
+    return fn is not None
 
 
 @functools.cache

@@ -33,8 +33,8 @@ from services.bus.codec import (
     decode_segments,
     encode_segment,
     label_to_y,
-    native_scan,
     parse,
+    resolve_segment_check,
 )
 from services.bus.keys import Keys
 from services.bus.session import Inbox, open_session
@@ -58,6 +58,7 @@ class LearnerService:
         self.cfg = cfg
         self.keys = Keys(cfg.run)
         self.run = RunFolder(run_dir, cfg)  # cfg: train.sinks
+        self.native_scan = resolve_segment_check(cfg.learner.segment_check)  # built now, not on a first segment
         self.total_steps = total_steps if total_steps is not None else cfg.train.total_steps
         if cfg.train.torch_threads:
             import torch
@@ -107,7 +108,6 @@ class LearnerService:
     # ---- lifecycle ---------------------------------------------------------------------
     def _open(self) -> None:
         keep_freed_heap()  # the batched segment check's blocks stay in the heap (services/heap.py)
-        native_scan()  # built (or found unavailable) now, not on the first segment
         s = self.session = open_session(self.cfg.bus)
         k = self.keys
         self.seg_inbox = Inbox(s, k.segments, self.drops, maxsize=20_000)
@@ -329,7 +329,7 @@ class LearnerService:
             if not self.seg_ready:  # checked a few at a time (one float check each, not one per segment)
                 payloads = [self.seg_backlog.popleft()[1] for _ in range(min(DECODE_BATCH, len(self.seg_backlog)))]
                 self.seg_ready.extend(decode_segments(payloads, self.cfg.run, self.obs_dim, self.act_dim,
-                                                      task=self.cfg.env.task))
+                                                      task=self.cfg.env.task, native=self.native_scan))
             m, seg = self.seg_ready.popleft()
             if not isinstance(seg, BadMessage) and seg.length > self.cfg.reward.segment_length:
                 seg = BadMessage("bad_shape", f"segment of {seg.length} steps")
