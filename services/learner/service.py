@@ -58,7 +58,8 @@ class LearnerService:
         self.cfg = cfg
         self.keys = Keys(cfg.run)
         self.run = RunFolder(run_dir, cfg)  # cfg: train.sinks
-        self.native_scan = resolve_segment_check(cfg.learner.segment_check)  # built now, not on a first segment
+        # learner.segment_check: the scan is built now, not on the first segment
+        self.native_segment_check = resolve_segment_check(cfg.learner.segment_check)
         self.total_steps = total_steps if total_steps is not None else cfg.train.total_steps
         if cfg.train.torch_threads:
             import torch
@@ -329,7 +330,7 @@ class LearnerService:
             if not self.seg_ready:  # checked a few at a time (one float check each, not one per segment)
                 payloads = [self.seg_backlog.popleft()[1] for _ in range(min(DECODE_BATCH, len(self.seg_backlog)))]
                 self.seg_ready.extend(decode_segments(payloads, self.cfg.run, self.obs_dim, self.act_dim,
-                                                      task=self.cfg.env.task, native=self.native_scan))
+                                                      task=self.cfg.env.task, native=self.native_segment_check))
             m, seg = self.seg_ready.popleft()
             if not isinstance(seg, BadMessage) and seg.length > self.cfg.reward.segment_length:
                 seg = BadMessage("bad_shape", f"segment of {seg.length} steps")
