@@ -48,9 +48,9 @@ def test_segments_behind_a_due_round_in_one_batch_are_all_kept(tmp_path):
         for i in range(N):
             seg = _segment(rng, episode=i // 5, t0=(i % 5) * SEG)
             pub.put(encode_segment(seg, cfg.run, cfg.env.task, seq=i).SerializeToString())
-        wait_for(lambda: svc.seg_inbox.q.qsize() == N, 30, "all segments in the learner's inbox")
+        wait_for(lambda: len(svc.seg_inbox) == N, 30, "all segments in the learner's inbox")
         passes = 0
-        while svc.seg_inbox.q.qsize() or svc.seg_backlog or svc.seg_ready:
+        while len(svc.seg_inbox) or svc.seg_backlog or svc.seg_ready:
             svc._drain_segments()  # stops at the due round each pass, as the serving loop's does
             passes += 1
             assert passes <= N
@@ -94,7 +94,7 @@ def test_a_segment_whose_physics_is_not_finite_is_dropped_at_the_learner(tmp_pat
         wait_for(lambda: pub.matching_status.matching, 30, "the learner's segment subscriber")
         pub.put(bad.SerializeToString())
         pub.put(good.SerializeToString())
-        wait_for(lambda: svc.seg_inbox.q.qsize() == 2, 30, "both segments in the learner's inbox")
+        wait_for(lambda: len(svc.seg_inbox) == 2, 30, "both segments in the learner's inbox")
         svc._drain_segments()
         assert svc.drops.snapshot() == {"segment:non_finite": 1}
         assert svc.received == {"actor-0": SEG} and len(svc.learner.replay) == SEG

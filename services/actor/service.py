@@ -210,7 +210,7 @@ class ActorService:
             if not active:
                 item = self.control_inbox.get(timeout=0.2)  # out of credit: wait for the learner
                 if item is not None:
-                    self.control_inbox.q.put(item)
+                    self.control_inbox.put_back(item)
                 self._poll_inboxes()
                 continue
             noise = None
