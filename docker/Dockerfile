@@ -7,8 +7,10 @@ ARG TORCH_SPEC="torch==2.13.0"
 ARG TORCH_INDEX="https://download.pytorch.org/whl/cpu"
 
 # EGL (Mesa llvmpipe) and OSMesa for offscreen MuJoCo rendering; tini reaps children and forwards signals.
-# gcc/g++: the actor's compiled policy kernel (actor.policy_kernel, built on first use for the host's
-# CPU) and torch.compile's CPU code (reward.compile); without them both fall back, slower, with a warning.
+# gcc/g++: the compiled parts built on first use for the host's CPU (the actor's policy kernel and
+# segment writer, actor.policy_kernel / actor.segment_write; the learner's segment check,
+# learner.segment_check) and torch.compile's CPU code (reward.compile); without them each falls back,
+# slower, with a warning.
 RUN apt-get update \
  && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 tini \
     gcc g++ libc6-dev \

@@ -57,6 +57,10 @@ class ActorConfig(_Section):
     # compiler on first use (reads the weights once per 4 rows; BLAS reads them once per row),
     # "numpy" through numpy/BLAS, "auto" native where it builds, else numpy with a warning.
     policy_kernel: Literal["auto", "native", "numpy"] = "auto"
+    # Segments to wire bytes: "native" writes them from the recorder's buffers with
+    # services/bus/native/segment_write.c (compiled on first use; the same bytes as protobuf's, in a
+    # fraction of the time), "python" through protobuf, "auto" native where it builds, else protobuf.
+    segment_write: Literal["auto", "native", "python"] = "auto"
 
 
 class LearnerServiceConfig(_Section):

@@ -55,43 +55,49 @@ class SegmentRecorder:
         self.record_physics = record_physics
         self.n = 0
         self.t0 = 0
-        self._obs: np.ndarray | None = None
-        self._actions: np.ndarray | None = None
-        self._state: np.ndarray | None = None  # (H+1, nq + nv + 3 nmocap + 4 nmocap) float64
-        self._with_physics = False
+        # The buffers, allocated on first use and reused for every segment after; rows [0, n] of obs
+        # and state and [0, n) of the rest hold the segment being recorded (what wire writers read:
+        # services/bus/segment_write.py).
+        self.obs: np.ndarray | None = None  # (H+1, obs_dim) float32
+        self.actions: np.ndarray | None = None  # (H, act_dim) float32
+        self.rewards: np.ndarray | None = None  # (H,) float32
+        self.successes: np.ndarray | None = None  # (H,) bool
+        self.state: np.ndarray | None = None  # (H+1, nq + nv + 3 nmocap + 4 nmocap) float64
+        self.layout: tuple[int, int, int] | None = None  # (nq, nv, nmocap) of the state rows
+        self.with_physics = False  # this segment's state rows and placement were captured
         self.placement = None
 
     def _allocate(self, obs: np.ndarray, env) -> None:
         h = self.seg_len
-        self._obs = np.empty((h + 1, len(obs)), np.float32)
-        self._rewards = np.empty(h, np.float32)
-        self._successes = np.empty(h, bool)
+        self.obs = np.empty((h + 1, len(obs)), np.float32)
+        self.rewards = np.empty(h, np.float32)
+        self.successes = np.empty(h, bool)
         if self.record_physics and env is not None:
-            self._layout = env.state_layout
-            self._state = np.empty((h + 1, env.state_size), np.float64)
+            self.layout = env.state_layout
+            self.state = np.empty((h + 1, env.state_size), np.float64)
 
     def start(self, obs: np.ndarray, env=None, t0: int = 0) -> None:
-        if self._obs is None:
+        if self.obs is None:
             self._allocate(obs, env)
         self.n = 0
         self.t0 = t0
-        self._obs[0] = obs
-        self._with_physics = env is not None and self._state is not None
-        if self._with_physics:
-            env.capture_into(self._state[0])
+        self.obs[0] = obs
+        self.with_physics = env is not None and self.state is not None
+        if self.with_physics:
+            env.capture_into(self.state[0])
             self.placement = env.placement()
 
     def record(self, action: np.ndarray, next_obs: np.ndarray, reward: float, success: bool,
                env=None) -> None:
         t = self.n
-        if self._actions is None:
-            self._actions = np.empty((self.seg_len, np.shape(action)[-1]), np.float32)
-        self._actions[t] = action
-        self._rewards[t] = reward
-        self._successes[t] = success
-        self._obs[t + 1] = next_obs
-        if self._with_physics and env is not None:
-            env.capture_into(self._state[t + 1])
+        if self.actions is None:
+            self.actions = np.empty((self.seg_len, np.shape(action)[-1]), np.float32)
+        self.actions[t] = action
+        self.rewards[t] = reward
+        self.successes[t] = success
+        self.obs[t + 1] = next_obs
+        if self.with_physics and env is not None:
+            env.capture_into(self.state[t + 1])
         self.n = t + 1
 
     @property
@@ -104,14 +110,14 @@ class SegmentRecorder:
     def emit(self, actor: str, episode: int, policy_version: int) -> Segment:
         n = self.n
         phys = None
-        if self._with_physics:
+        if self.with_physics:
             from trend_core.envs import split_state  # envs imports gymnasium: only where physics is kept
 
-            st = split_state(self._state[: n + 1], self._layout)
+            st = split_state(self.state[: n + 1], self.layout)
             phys = SegmentPhysics(qpos=st.qpos, qvel=st.qvel, mocap_pos=st.mocap_pos, mocap_quat=st.mocap_quat,
                                   body_pos=self.placement.body_pos, site_pos=self.placement.site_pos)
         return Segment(
-            obs=self._obs[: n + 1].copy(), actions=self._actions[:n].copy(), rewards=self._rewards[:n].copy(),
-            successes=self._successes[:n].copy(), terminals=np.zeros(n, bool),
+            obs=self.obs[: n + 1].copy(), actions=self.actions[:n].copy(), rewards=self.rewards[:n].copy(),
+            successes=self.successes[:n].copy(), terminals=np.zeros(n, bool),
             actor=actor, episode=episode, t0=self.t0, policy_version=policy_version, physics=phys,
         )

@@ -15,8 +15,9 @@ import numpy as np
 import torch
 
 from services.bus import trend_pb2 as pb
-from services.bus.codec import BadMessage, DropCounter, check_count, encode_segment, parse
+from services.bus.codec import BadMessage, DropCounter, check_count, parse
 from services.bus.keys import Keys
+from services.bus.segment_write import SegmentWriter, resolve_segment_write
 from services.bus.session import Inbox, open_session
 from services.config import ServiceConfig, actor_seed_offset, resolve_actor_id
 from trend_core.envs import MetaWorldEnv
@@ -36,6 +37,7 @@ class ActorService:
         offset = actor_seed_offset(self.id, ac.seed_offset)
         self.seed = cfg.train.seed * 1_000_000 + offset + (500_000 if self.role == "eval" else 0)
         self.policy_kernel = resolve_policy_kernel(ac.policy_kernel)  # before anything starts
+        self.writer = SegmentWriter(cfg.run, self.id, cfg.env.task, native=resolve_segment_write(ac.segment_write))
         n_envs = ac.num_envs if self.role == "explore" else 1
         self.envs = [MetaWorldEnv(cfg.env.task, self.seed + 7919 * i, cfg.env.episode_length) for i in range(n_envs)]
         self.env = self.envs[0]
@@ -181,12 +183,14 @@ class ActorService:
         h = self.cfg.reward.segment_length
         reserved = 0
         states: list[dict | None] = [None] * len(self.envs)
+        # one recorder per env, its buffers reused segment after segment (the writer reads them in place)
+        recorders = [SegmentRecorder(h, record_physics=self.cfg.actor.record_physics) for _ in self.envs]
 
         def begin_episode(i: int) -> dict | None:
             if max_episodes is not None and self.started_episodes >= max_episodes:
                 return None
             env = self.envs[i]
-            rec = SegmentRecorder(h, record_physics=self.cfg.actor.record_physics)
+            rec = recorders[i]
             obs = env.reset()
             rec.start(obs, env, t0=0)
             self.started_episodes += 1
@@ -227,10 +231,9 @@ class ActorService:
                 rec.record(action, obs, r, s, env)
                 if not (rec.full or done):
                     continue
-                seg = rec.emit(self.id, st["episode"], st["version"])
-                self.pub.put(encode_segment(seg, self.cfg.run, self.cfg.env.task, self.seq, done).SerializeToString())
+                self.pub.put(self.writer.write(rec, st["episode"], st["version"], self.seq, done))
                 self.seq += 1
-                self.sent_steps += seg.length
+                self.sent_steps += len(rec)
                 reserved -= st["need"]
                 boundary = True
                 if done:
