@@ -4,7 +4,6 @@ to numpy while "native" stops the actor at start naming the key."""
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -14,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.native_helpers import start_without_compiler
 from trend_core import native_build, native_policy
 from trend_core.config import ConfigError
 from trend_core.sac import Actor, NumpyPolicy
@@ -106,13 +106,10 @@ def test_the_build_is_cached_per_machine_and_an_actor_without_a_compiler_stops_n
     assert _cli(["-c", probe], tmp_path).stdout.startswith("True")  # loaded, not rebuilt
     assert built[0].stat().st_mtime_ns == stamp and len(list(built[0].parent.iterdir())) == 1
 
-    conf = tmp_path / "c.toml"
-    conf.write_text('run = "k"\n')
-    r = _cli(["-m", "services.cli", "actor", "-c", str(conf), "--run-dir", str(tmp_path / "run"),
-              "--episodes", "1"], tmp_path, CC="/nonexistent/cc", TREND_ACTOR__POLICY_KERNEL="native")
+    r, effective = start_without_compiler(tmp_path, "actor", "actor.policy_kernel", "--episodes", "1")
     assert r.returncode == 2, r.stderr[-1500:]
     assert "actor.policy_kernel" in r.stderr and "/nonexistent/cc" in r.stderr
-    assert json.loads((tmp_path / "run" / "config" / "actor-0.json").read_text())["actor"]["policy_kernel"] == "native"
+    assert effective["actor"]["policy_kernel"] == "native"
 
 
 def test_a_cache_directory_others_can_write_to_is_passed_over(tmp_path, monkeypatch):

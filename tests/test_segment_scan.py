@@ -6,13 +6,8 @@ Python decoding gives it, and the form our senders write must be taken by the sc
 
 from __future__ import annotations
 
-import json
-import os
 import pickle
 import struct
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,6 +27,7 @@ from services.bus.codec import (
     parse,
     resolve_segment_check,
 )
+from tests.native_helpers import start_without_compiler
 from tests.segment_helpers import same_decode_result, same_message
 from trend_core.config import ConfigError
 from trend_core.segments import Segment, SegmentPhysics
@@ -258,14 +254,7 @@ def test_the_learner_checks_segments_as_learner_segment_check_says(monkeypatch):
 
 
 def test_a_learner_told_to_use_the_scan_where_none_builds_stops_naming_the_key(tmp_path):
-    conf = tmp_path / "c.toml"
-    conf.write_text('run = "k"\n')
-    env = {**os.environ, "TREND_CACHE_DIR": str(tmp_path / "cache"), "CC": "/nonexistent/cc",
-           "TREND_LEARNER__SEGMENT_CHECK": "native"}
-    r = subprocess.run([sys.executable, "-m", "services.cli", "learner", "-c", str(conf), "--run-dir",
-                        str(tmp_path / "run"), "--steps", "10"], cwd=Path(__file__).parents[1], env=env,
-                       capture_output=True, text=True, timeout=120)
+    r, effective = start_without_compiler(tmp_path, "learner", "learner.segment_check", "--steps", "10")
     assert r.returncode == 2, r.stderr[-1500:]
     assert "learner.segment_check" in r.stderr and "/nonexistent/cc" in r.stderr
-    effective = json.loads((tmp_path / "run" / "config" / "learner.json").read_text())
     assert effective["learner"]["segment_check"] == "native"

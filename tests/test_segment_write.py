@@ -6,11 +6,6 @@ exactly as protobuf fails, and ``actor.segment_write`` chooses it as the other n
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -21,6 +16,7 @@ from hypothesis import strategies as st
 from services.bus import segment_write
 from services.bus.codec import decode_segments, encode_segment, native_scan
 from services.bus.segment_write import SegmentWriter, native_writer, resolve_segment_write
+from tests.native_helpers import start_without_compiler
 from trend_core.config import ConfigError
 from trend_core.segments import SegmentRecorder
 
@@ -175,14 +171,7 @@ def test_the_actor_encodes_segments_as_actor_segment_write_says(monkeypatch):
 
 
 def test_an_actor_told_to_use_the_writer_where_none_builds_stops_naming_the_key(tmp_path):
-    conf = tmp_path / "c.toml"
-    conf.write_text('run = "k"\n')
-    env = {**os.environ, "TREND_CACHE_DIR": str(tmp_path / "cache"), "CC": "/nonexistent/cc",
-           "TREND_ACTOR__SEGMENT_WRITE": "native", "TREND_ACTOR__POLICY_KERNEL": "numpy"}
-    r = subprocess.run([sys.executable, "-m", "services.cli", "actor", "-c", str(conf), "--run-dir",
-                        str(tmp_path / "run")], cwd=Path(__file__).parents[1], env=env,
-                       capture_output=True, text=True, timeout=120)
+    r, effective = start_without_compiler(tmp_path, "actor", "actor.segment_write", TREND_ACTOR__POLICY_KERNEL="numpy")
     assert r.returncode == 2, r.stderr[-1500:]
     assert "actor.segment_write" in r.stderr and "/nonexistent/cc" in r.stderr
-    effective = json.loads((tmp_path / "run" / "config" / "actor-0.json").read_text())
     assert effective["actor"]["segment_write"] == "native"
