@@ -116,6 +116,18 @@ def test_the_compiled_writer_writes_it_and_reuses_the_recorders_buffers(monkeypa
     assert len(w._sources) == 2  # one struct per recorder, built once
 
 
+def test_a_placement_whose_arrays_are_replaced_is_read_anew(monkeypatch):
+    rng = np.random.default_rng(5)
+    rec, w = SegmentRecorder(20), SegmentWriter("r", "a", "t")
+    record(rec, rng, 20, 7, 3, FakeEnv(rng, 5, 4, 1, 6, 3))
+    native_only(w, monkeypatch)
+    first = w.write(rec, 0, 0, 0)
+    rec.placement.body_pos = rng.standard_normal((6, 3))  # same Placement object, new array
+    second = w.write(rec, 0, 0, 0)
+    monkeypatch.undo()
+    assert first != second and second == protobuf_bytes(rec, "r", "a", "t", 0, 0, 0, False)
+
+
 def test_a_segment_the_writer_wrote_is_taken_by_the_receivers_scan():
     if native_scan()[0] is None:
         pytest.skip("no native segment scan")

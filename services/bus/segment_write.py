@@ -85,7 +85,7 @@ class SegmentWriter:
         self._fn = native_writer()[0] if native else None
         self._names = (run.encode(), actor.encode(), task.encode())  # what the struct points into
         # per recorder (by id; the entry holds the recorder, so the id is not reused while cached):
-        # the struct, the buffers it points at, and the placement whose pointers it holds
+        # the struct, the buffers it points at, and the placement arrays whose pointers it holds
         self._sources: dict[int, list] = {}
         self._grow(1 << 16)
 
@@ -122,7 +122,7 @@ class SegmentWriter:
 
     def _entry(self, rec: SegmentRecorder) -> list | None:
         """[rec, the struct pointing at its buffers, those buffers, the state rows' address, the
-        placement pointed at]: built once per recorder and buffer set; None where the buffers are not
+        placement arrays pointed at]: built once per recorder and buffer set; None where the buffers are not
         the plain arrays the writer reads."""
         entry = self._sources.get(id(rec))
         if entry is not None and entry[0] is rec:
@@ -154,13 +154,14 @@ class SegmentWriter:
     def _placed(entry: list, placement) -> bool:
         """Points the struct at this placement's arrays (once per placement); False where they are not
         float64 C arrays of 3 columns."""
-        if entry[4] is placement:
-            return True
         body, site = placement.body_pos, placement.site_pos
+        held = entry[4]
+        if held is not None and held[0] is body and held[1] is site:
+            return True
         if not (_c_contiguous(body, site) and body.dtype == site.dtype == np.float64
                 and body.shape[1:] == site.shape[1:] == (3,)):
             return False
         src = entry[1]
         src.body, src.site, src.nbody, src.nsite = _addr(body), _addr(site), len(body), len(site)
-        entry[4] = placement  # held here, so the addresses stay valid
+        entry[4] = (body, site)  # held here, so the addresses stay valid
         return True
