@@ -44,8 +44,8 @@ class Inbox:
     ``Queue.put`` takes a lock and notifies a condition every time, while a deque's append is atomic
     under the GIL; the waiting side is woken through an event that is set only when it is clear (a
     reader that finds the deque empty clears it, then looks again before it waits, so no sample is
-    missed). On the transport benchmark this receive path is the subscriber's share of the gap to
-    Zenoh's own FIFO channel."""
+    missed). (Draining Zenoh's own FIFO channel in the service thread instead measured no faster
+    on the transport benchmark: `bench/results/transport_native_write_quiet.txt`.)"""
 
     def __init__(self, session: zenoh.Session, key: str, drops: DropCounter, maxsize: int = 10_000):
         self.maxsize = maxsize
