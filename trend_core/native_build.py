@@ -5,6 +5,8 @@ A build is cached by the hash of its source, the compiler, its flags and the CPU
 is only valid on the CPU it was built for), in ``$TREND_CACHE_DIR`` (default ``~/.cache/trend``), else the
 temp directory; only a directory that is ours and writable by no one else (a library loaded from it runs
 as us). Where no compiler works, :func:`build` says why, and each caller falls back to its Python path.
+:func:`load` builds one entry point with its C signature; :func:`resolve` turns a setting
+("auto" | "native" | its Python path's name) into whether the compiled code is used.
 """
 
 from __future__ import annotations
@@ -15,8 +17,12 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
+import warnings
 from pathlib import Path
+
+from trend_core.config import ConfigError
 
 _FLAGS = (["-O3", "-march=native"], ["-O3"])  # -march=native first; some compilers/targets lack it
 
@@ -99,3 +105,32 @@ def build(source: Path, symbol: str) -> tuple[ctypes._CFuncPtr | None, str]:
         except (OSError, AttributeError) as e:
             errors.append(f"{lib_path}: {e}")
     return None, "; ".join(errors)
+
+
+def load(source: Path, symbol: str, restype: type | None, argtypes: list[type],
+         little_endian: bool = False) -> tuple[ctypes._CFuncPtr | None, str]:
+    """``build`` with the entry point's C signature set. ``little_endian``: the code reads the wire's
+    little-endian floats in place, so a big-endian host has none."""
+    if little_endian and sys.byteorder != "little":
+        return None, "a big-endian host (the wire's floats are little-endian)"
+    fn, why = build(source, symbol)
+    if fn is not None:
+        fn.restype, fn.argtypes = restype, argtypes
+    return fn, why
+
+
+def resolve(setting: str, python: str, loaded: tuple[ctypes._CFuncPtr | None, str], key: str, what: str,
+            fallback: str) -> bool:
+    """A native setting as whether the compiled code is used: ``python`` (the Python path's name) False;
+    "native" True, or a configuration error naming ``key`` where ``what`` cannot be built
+    (``loaded``: its ``load`` result); "auto" whether it builds, with a warning saying ``fallback``
+    where it does not."""
+    if setting == python:
+        return False
+    fn, why = loaded
+    if fn is None and setting == "native":
+        raise ConfigError(f"{key} = 'native' but {what} cannot be built here: {why}")
+    if fn is None:
+        warnings.warn(f"{key} = {setting!r}: {fallback}, {what} is unavailable ({why})", RuntimeWarning,
+                      stacklevel=3)
+    return fn is not None

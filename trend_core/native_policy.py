@@ -14,13 +14,11 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 from trend_core import native_build
-from trend_core.config import ConfigError
 
 SOURCE = Path(__file__).parent / "native" / "policy.c"
 COLS = 16  # the kernel's block of output columns: layer widths are padded to a multiple
@@ -30,26 +28,15 @@ MODE_RAW, MODE_MEAN, MODE_SAMPLE = 0, 1, 2
 @functools.cache
 def load() -> tuple[ctypes._CFuncPtr | None, str]:
     """(the kernel's entry point, "") or (None, why it is not available). Once per process."""
-    fn, why = native_build.build(SOURCE, "trend_policy")
-    if fn is not None:
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
-    return fn, why
+    return native_build.load(SOURCE, "trend_policy", ctypes.c_int,
+                             [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int])
 
 
 def resolve(setting: str) -> str:
-    """``actor.policy_kernel`` resolved to "native" or "numpy": "auto" is native where it builds,
-    else numpy with a warning; "native" where it cannot build is a configuration error."""
-    if setting == "numpy":
-        return "numpy"
-    fn, why = load()
-    if fn is not None:
-        return "native"
-    if setting == "native":
-        raise ConfigError(f"actor.policy_kernel = 'native' but the kernel cannot be built here: {why}")
-    warnings.warn(f"actor.policy_kernel = 'auto': acting through numpy, the native kernel is unavailable "
-                  f"({why})", RuntimeWarning, stacklevel=2)
-    return "numpy"
+    """``actor.policy_kernel`` resolved to "native" or "numpy" (``native_build.resolve``)."""
+    native = native_build.resolve(setting, "numpy", load(), "actor.policy_kernel", "the native kernel",
+                                  "acting through numpy")
+    return "native" if native else "numpy"
 
 
 def _up(n: int, m: int) -> int:

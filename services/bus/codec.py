@@ -9,7 +9,6 @@ from __future__ import annotations
 import ctypes
 import functools
 import math
-import sys
 import threading
 import warnings
 from collections import Counter
@@ -22,7 +21,6 @@ import numpy as np
 
 from services.bus import trend_pb2 as pb
 from trend_core import native_build
-from trend_core.config import ConfigError
 from trend_core.segments import Segment, SegmentPhysics
 from trend_core.teacher import NO_PREFERENCE
 
@@ -322,28 +320,15 @@ class _Expect(ctypes.Structure):
 @functools.cache
 def native_scan() -> tuple[ctypes._CFuncPtr | None, str]:
     """(the compiled segment scan, "") or (None, why it is not available). Once per process."""
-    if sys.byteorder != "little":
-        return None, "a big-endian host (the wire's floats are little-endian)"
-    fn, why = native_build.build(_SCAN_SOURCE, "trend_scan_segments")
-    if fn is not None:
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                       ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64]
-    return fn, why
+    return native_build.load(_SCAN_SOURCE, "trend_scan_segments", ctypes.c_int,
+                             [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                              ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64], little_endian=True)
 
 
 def resolve_segment_check(setting: str) -> bool:
-    """``learner.segment_check`` as ``decode_segments``' ``native``: "python" False; "native" True,
-    or a configuration error where the scan cannot be built; "auto" whether it builds (with a warning
-    where it does not)."""
-    if setting == "python":
-        return False
-    fn, why = native_scan()
-    if fn is None and setting == "native":
-        raise ConfigError(f"learner.segment_check = 'native' but the segment scan cannot be built here: {why}")
-    if fn is None:
-        _warn_python(why)
-    return fn is not None
+    """``learner.segment_check`` as ``decode_segments``' ``native`` (``native_build.resolve``)."""
+    return native_build.resolve(setting, "python", native_scan(), "learner.segment_check", "the segment scan",
+                                "segments are checked in Python")
 
 
 @functools.cache

@@ -13,15 +13,12 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 from services.bus.codec import encode_segment
 from trend_core import native_build
-from trend_core.config import ConfigError
 from trend_core.segments import SegmentRecorder
 
 _SOURCE = Path(__file__).parent / "native" / "segment_write.c"
@@ -45,27 +42,15 @@ class _Source(ctypes.Structure):
 @functools.cache
 def native_writer() -> tuple[ctypes._CFuncPtr | None, str]:
     """(the compiled segment writer, "") or (None, why it is not available). Once per process."""
-    if sys.byteorder != "little":
-        return None, "a big-endian host (the wire's floats are little-endian)"
-    fn, why = native_build.build(_SOURCE, "trend_write_segment")
-    if fn is not None:
-        fn.restype = ctypes.c_int64
-        fn.argtypes = [ctypes.POINTER(_Source), ctypes.c_void_p, ctypes.c_int64]  # a _Source passes by reference
-    return fn, why
+    # a _Source passes by reference
+    return native_build.load(_SOURCE, "trend_write_segment", ctypes.c_int64,
+                             [ctypes.POINTER(_Source), ctypes.c_void_p, ctypes.c_int64], little_endian=True)
 
 
 def resolve_segment_write(setting: str) -> bool:
-    """``actor.segment_write`` as whether the compiled writer is used: "python" False; "native" True,
-    or a configuration error where it cannot be built; "auto" whether it builds (warning where not)."""
-    if setting == "python":
-        return False
-    fn, why = native_writer()
-    if fn is None and setting == "native":
-        raise ConfigError(f"actor.segment_write = 'native' but the segment writer cannot be built here: {why}")
-    if fn is None:
-        warnings.warn(f"segments are encoded through protobuf, the native writer is unavailable ({why})",
-                      RuntimeWarning, stacklevel=2)
-    return fn is not None
+    """``actor.segment_write`` as whether the compiled writer is used (``native_build.resolve``)."""
+    return native_build.resolve(setting, "python", native_writer(), "actor.segment_write", "the segment writer",
+                                "segments are encoded through protobuf")
 
 
 def _addr(a: np.ndarray) -> int:
