@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 from trend_core.config import ConfigError
@@ -119,15 +120,15 @@ def load(source: Path, symbol: str, restype: type | None, argtypes: list[type],
     return fn, why
 
 
-def resolve(setting: str, python: str, loaded: tuple[ctypes._CFuncPtr | None, str], key: str, what: str,
-            fallback: str) -> bool:
-    """A native setting as whether the compiled code is used: ``python`` (the Python path's name) False;
-    "native" True, or a configuration error naming ``key`` where ``what`` cannot be built
-    (``loaded``: its ``load`` result); "auto" whether it builds, with a warning saying ``fallback``
-    where it does not."""
+def resolve(setting: str, python: str, loader: Callable[[], tuple[ctypes._CFuncPtr | None, str]], key: str,
+            what: str, fallback: str) -> bool:
+    """A native setting as whether the compiled code is used: ``python`` (the Python path's name) False,
+    without building anything; "native" True, or a configuration error naming ``key`` where ``what``
+    cannot be built (``loader``: its cached ``load``); "auto" whether it builds, with a warning saying
+    ``fallback`` where it does not."""
     if setting == python:
         return False
-    fn, why = loaded
+    fn, why = loader()
     if fn is None and setting == "native":
         raise ConfigError(f"{key} = 'native' but {what} cannot be built here: {why}")
     if fn is None:

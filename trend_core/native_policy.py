@@ -34,7 +34,7 @@ def load() -> tuple[ctypes._CFuncPtr | None, str]:
 
 def resolve(setting: str) -> str:
     """``actor.policy_kernel`` resolved to "native" or "numpy" (``native_build.resolve``)."""
-    native = native_build.resolve(setting, "numpy", load(), "actor.policy_kernel", "the native kernel",
+    native = native_build.resolve(setting, "numpy", load, "actor.policy_kernel", "the native kernel",
                                   "acting through numpy")
     return "native" if native else "numpy"
 

@@ -327,7 +327,7 @@ def native_scan() -> tuple[ctypes._CFuncPtr | None, str]:
 
 def resolve_segment_check(setting: str) -> bool:
     """``learner.segment_check`` as ``decode_segments``' ``native`` (``native_build.resolve``)."""
-    return native_build.resolve(setting, "python", native_scan(), "learner.segment_check", "the segment scan",
+    return native_build.resolve(setting, "python", native_scan, "learner.segment_check", "the segment scan",
                                 "segments are checked in Python")
 
 

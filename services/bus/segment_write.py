@@ -49,7 +49,7 @@ def native_writer() -> tuple[ctypes._CFuncPtr | None, str]:
 
 def resolve_segment_write(setting: str) -> bool:
     """``actor.segment_write`` as whether the compiled writer is used (``native_build.resolve``)."""
-    return native_build.resolve(setting, "python", native_writer(), "actor.segment_write", "the segment writer",
+    return native_build.resolve(setting, "python", native_writer, "actor.segment_write", "the segment writer",
                                 "segments are encoded through protobuf")
 
 
