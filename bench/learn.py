@@ -340,6 +340,30 @@ def _mean(values) -> float | None:
     return float(np.mean(xs)) if xs else None
 
 
+def time_split(metrics: list[dict]) -> dict[str, float] | None:
+    """Seconds of training in each phase of `trend train`'s loop (its ``timing`` rows summed: BC
+    pretraining, SAC updates, reward rounds, evaluations, checkpoints, the rest; ``wall``, their sum),
+    or None for a run from before the loop kept them."""
+    rows = [r for r in metrics if r.get("kind") == "timing"]
+    if not rows:
+        return None
+    keys = [k for k in rows[0] if k.endswith("_s")]
+    return {k[:-2]: float(sum(r.get(k, 0.0) for r in rows)) for k in keys}
+
+
+def time_fractions(split: dict[str, float] | None) -> dict[str, float] | None:
+    """Each phase's share of the training wall time."""
+    if not split or not split.get("wall"):
+        return None
+    return {k: v / split["wall"] for k, v in split.items() if k != "wall"}
+
+
+def _mean_fractions(fracs: list[dict[str, float] | None]) -> dict[str, float] | None:
+    """Phase by phase, the mean share over the runs that kept timing rows."""
+    have = [f for f in fracs if f]
+    return {k: float(np.mean([f[k] for f in have])) for k in have[0]} if have else None
+
+
 def summarise(run: dict, budgets: list[int]) -> dict:
     """One run's figures, from its run folder."""
     from services.plot import load_run
@@ -370,6 +394,7 @@ def summarise(run: dict, budgets: list[int]) -> dict:
             "reward_true_pair_acc_last": rounds[-1].get("reward_true_pair_acc") if rounds else None,
             # [env steps, labels trained on so far] after each reward round: labels by checkpoint
             "label_schedule": [[int(r["env_steps"]), int(r["labels_total"])] for r in rounds],
+            "time_split_s": time_split(metrics),  # where the run's training time went, phase by phase
             "config": migrate_stored(data["config"]), "provenance": data["provenance"]}  # what it ran with
 
 
@@ -424,7 +449,8 @@ def build_report(rows: list[dict], protocol: str, proto: dict) -> dict:
             **{f"{k}_mean": _mean(r[k] for r in g)
                for k in ("clean_ratio", "clean_ratio_last", "clean_ratio_last_epoch", "reward_true_pair_acc_last")},
             "labels": _mean(r["labels"] for r in g), "env_steps": _mean(r["env_steps"] for r in g),
-            "wall_s_mean": _mean(r.get("wall_s") for r in g)}
+            "wall_s_mean": _mean(r.get("wall_s") for r in g),
+            "time_fraction_mean": _mean_fractions([time_fractions(r.get("time_split_s")) for r in g])}
     comparisons = {}
     for t, e in {(r["task"], r["eps"]) for r in rows}:
         sub = [r for r in rows if r["task"] == t and r["eps"] == e]
@@ -511,6 +537,9 @@ def markdown_table(report: dict) -> str:
                 clean = "—" if v["clean_ratio_mean"] is None else \
                     f"{_pct(v['clean_ratio_mean'])}; {_pct(v['clean_ratio_last_mean'])}"
                 wall = "—" if v["wall_s_mean"] is None else f"{v['wall_s_mean'] / 60:.0f} min"
+                share = v.get("time_fraction_mean")
+                if share and v["wall_s_mean"] is not None:  # runs that kept timing rows: where the time went
+                    wall += f" ({_pct(share['reward'])} reward rounds, {_pct(share['update'])} SAC updates)"
                 lines.append(f"| {names.get(m, m)} | {e} | {len(v['seeds'])} | {spread} | {per_seed}% | "
                              f"{_pct(v['auc_mean'])} | {clean} | {v['labels']:.0f} | {v['env_steps']:.0f} | {wall} |")
     eff = report["summary"].get("label_efficiency") or {}

@@ -130,6 +130,19 @@ def test_a_resumed_runs_wall_time_counts_the_parts_before_its_resume():
     assert learn.earlier_parts_s([r for r in rows if r["kind"] != "resumed"]) == 0.0
 
 
+def test_a_runs_time_split_sums_its_timing_rows_phase_by_phase():
+    """Each timing row covers the time since the one before; the split sums them (a resumed run's
+    rows from both parts alike) and the fractions are each phase's share of the sum."""
+    rows = [{"kind": "timing", "time": 1.0, "env_steps": 200, "update_s": 3.0, "reward_s": 5.0, "other_s": 2.0,
+             "wall_s": 10.0},
+            {"kind": "train", "time": 2.0}, {"kind": "resumed", "time": 3.0},
+            {"kind": "timing", "time": 4.0, "env_steps": 400, "update_s": 7.0, "reward_s": 1.0, "other_s": 2.0,
+             "wall_s": 10.0}]
+    assert learn.time_split(rows) == {"update": 10.0, "reward": 6.0, "other": 4.0, "wall": 20.0}
+    assert learn.time_fractions(learn.time_split(rows)) == {"update": 0.5, "reward": 0.3, "other": 0.2}
+    assert learn.time_split([r for r in rows if r["kind"] != "timing"]) is None
+
+
 def _protocol_sets(protocol: str, method: str, seed: int, eps: float = 0.4) -> list[str]:
     return learn.run_sets(method, "button-press-v3", eps, seed, learn.PROTOCOLS[protocol]["set"])
 

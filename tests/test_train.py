@@ -49,6 +49,16 @@ def test_trend_train_cli_finishes_and_writes_metrics_and_a_checkpoint(tmp_path, 
     evals = folder.read_metrics("eval")
     assert "mean_r_hat_return" not in evals[0] and np.isfinite(evals[-1]["mean_r_hat_return"])
     assert json.loads((run / "config.json").read_text())["query"]["interval_steps"] == 200
+    # One timing row per checkpoint (200, and the final one at 300): the loop's phases, which add up to
+    # the interval's wall time, and the phases this run went through each took time.
+    timing = folder.read_metrics("timing")
+    assert [r["env_steps"] for r in timing] == [200, 300]
+    phases = ("bc_pretrain_s", "update_s", "reward_s", "eval_s", "checkpoint_s", "other_s")
+    for r in timing:
+        assert all(r[k] >= 0 for k in phases)
+        assert sum(r[k] for k in phases) == pytest.approx(r["wall_s"])
+    assert timing[0]["bc_pretrain_s"] > 0 and timing[1]["bc_pretrain_s"] == 0
+    assert all(sum(r[k] for r in timing) > 0 for k in ("update_s", "reward_s", "eval_s", "checkpoint_s"))
 
 
 @pytest.mark.slow

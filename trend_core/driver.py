@@ -7,6 +7,7 @@ teacher about ``query.per_round`` pairs. It is the yardstick for the distributed
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -38,6 +39,31 @@ def reward_round(learner: TrendLearner, teacher: ScriptedTeacher) -> dict[str, f
             **learner.round_record(stats)}
 
 
+class PhaseClock:
+    """Wall seconds the loop spends in each of its phases (BC pretraining, SAC updates, reward rounds,
+    evaluations, checkpoints; the rest is acting, env steps and bookkeeping). ``take`` returns the seconds since the
+    previous ``take`` and starts a new interval, so a run's ``timing`` rows sum to its training time
+    however often it was resumed. Timing only: nothing it measures feeds back into training."""
+
+    PHASES = ("bc_pretrain", "update", "reward", "eval", "checkpoint")
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.seconds = dict.fromkeys(self.PHASES, 0.0)
+
+    def add(self, phase: str, since: float) -> None:
+        self.seconds[phase] += time.perf_counter() - since
+
+    def take(self) -> dict[str, float]:
+        now = time.perf_counter()
+        wall = now - self.start
+        out = {f"{k}_s": v for k, v in self.seconds.items()}
+        out["other_s"] = wall - sum(self.seconds.values())
+        out["wall_s"] = wall
+        self.start, self.seconds = now, dict.fromkeys(self.PHASES, 0.0)
+        return out
+
+
 class Trainer:
     def __init__(self, cfg: TrendConfig, run_dir: str | Path, progress: bool = True):
         self.cfg = cfg
@@ -62,6 +88,7 @@ class Trainer:
         random_seed = t.seed_actions == "random" or (t.seed_actions == "auto" and self.learner.demos is None)
         self.random_seed_actions = random_seed
         self.clip = EvalClip(self.eval_env, cfg) if t.eval_video else None
+        self.clock = PhaseClock()
 
     # ---- checkpoint --------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -87,6 +114,16 @@ class Trainer:
             self.noise.rng.bit_generator.state = d["noise_rng"]
 
     def checkpoint(self) -> Path:
+        t = time.perf_counter()
+        path = self._save_checkpoint()
+        self.clock.add("checkpoint", t)
+        # Logged after the checkpoint, at its step: a resume truncates rows after the step it resumes from,
+        # so every kept row covers time that produced kept progress.
+        self.run.log("timing", env_steps=self.learner.env_steps, updates=self.learner.sac.updates,
+                     **self.clock.take())
+        return path
+
+    def _save_checkpoint(self) -> Path:
         return self.run.save_checkpoint(self.state_dict(), self.learner.env_steps, self.cfg.train.checkpoint_keep)
 
     def resume(self) -> bool:
@@ -123,19 +160,30 @@ class Trainer:
             ep_succ |= s
             rec.record(action, obs, r, s)
             lrn.steps_taken(1)
+            t_update = time.perf_counter()
             while lrn.updates_owed():
                 self.last_update = lrn.owed_update()
+            self.clock.add("update", t_update)
             if rec.full or done:
                 lrn.add_segment(rec.emit("local", self.episode, lrn.policy_version))
                 rec.start(obs, t0=t)
                 if lrn.round_due():  # asked, labelled and trained at once: a lockstep round
-                    self.run.log("reward", env_steps=lrn.env_steps, asked_at=lrn.env_steps, round=lrn.reward_rounds,
-                                 **reward_round(lrn, self.teacher))
+                    n_round, t_round = lrn.reward_rounds, time.perf_counter()
+                    record = reward_round(lrn, self.teacher)
+                    self.clock.add("reward", t_round)
+                    self.run.log("reward", env_steps=lrn.env_steps, asked_at=lrn.env_steps, round=n_round, **record)
         self.episode += 1
         # action_sum fingerprints the episode's actions: equal runs give equal sums.
         return {"episode_return": ep_ret, "episode_success": float(ep_succ), "action_sum": act_sum}
 
     def evaluate(self) -> dict[str, float]:
+        t = time.perf_counter()
+        try:
+            return self._evaluate()
+        finally:
+            self.clock.add("eval", t)
+
+    def _evaluate(self) -> dict[str, float]:
         learned = self.learner.reward_rounds > 0 and not self.cfg.train.oracle_reward
         res = summary(evaluate(self.learner, self.eval_env, self.cfg.train.eval_episodes, self.clip,
                                reward_hat=learned))
@@ -200,6 +248,13 @@ class Trainer:
         steps = self.cfg.bc.pretrain_steps if self.learner.demos is not None else 0
         if not steps:
             return []
+        t = time.perf_counter()
+        try:
+            return self._pretrain_steps(steps)
+        finally:
+            self.clock.add("bc_pretrain", t)
+
+    def _pretrain_steps(self, steps: int) -> list[float]:
         bar = self._bar(steps, 0, desc="BC pretraining")
         losses = self.learner.pretrain_bc(
             progress=(lambda n, loss: (bar.update(n), bar.set_postfix(loss=f"{loss:.4f}", refresh=False)))
