@@ -22,7 +22,17 @@ def _reader(path) -> EventAccumulator:
     return acc
 
 
-def test_tensorboard_reads_every_eval_and_a_resume_drops_what_came_after_the_checkpoint(tmp_path):
+@pytest.mark.parametrize("writers_before", [0, 9], ids=["first-writer", "tenth-writer"])
+def test_tensorboard_reads_every_eval_and_a_resume_drops_what_came_after_the_checkpoint(tmp_path, monkeypatch,
+                                                                                        writers_before):
+    """Also when the process has opened other writers before (the whole suite in one process): the
+    resumed writer's file, the tenth, still sorts after the ninth it resumes within one second."""
+    import itertools
+
+    from trend_core.sinks import tensorboard as tb
+
+    monkeypatch.setattr(tb, "_WRITERS", itertools.count(writers_before))
+    monkeypatch.setattr(tb.time, "time", lambda: 1_800_000_000.0)  # both writers open in the same second
     run = RunFolder(tmp_path)
     for step, rate in ((0, 0.1), (100, 0.2), (200, 0.9)):
         run.log("eval", env_steps=step, success_rate=rate, mean_return=10 * rate, note="text is not a scalar")

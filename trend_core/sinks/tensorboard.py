@@ -43,9 +43,11 @@ class TensorBoardSink(Sink):
         from tensorboard.summary.writer.record_writer import RecordWriter
 
         self._Event, self._SessionLog, self._Summary = Event, SessionLog, Summary
-        # TensorBoard's own naming: a new file per writer, never appended to by two.
+        # TensorBoard's own naming: a new file per writer, never appended to by two. Readers take the
+        # files in name order, so the per-process count is zero-padded: a resumed writer's file (".10")
+        # must sort after the one it resumes (".9") when both start in the same second.
         name = (f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}."
-                f"{next(_WRITERS)}.trend")
+                f"{next(_WRITERS):06d}.trend")
         folder.mkdir(parents=True, exist_ok=True)
         self._writer = RecordWriter(open(folder / name, "ab"))  # noqa: SIM115 (open for the sink's life)
         self._write(Event(wall_time=time.time(), step=0, file_version="brain.Event:2"))
