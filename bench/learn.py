@@ -450,7 +450,8 @@ def build_report(rows: list[dict], protocol: str, proto: dict) -> dict:
                for k in ("clean_ratio", "clean_ratio_last", "clean_ratio_last_epoch", "reward_true_pair_acc_last")},
             "labels": _mean(r["labels"] for r in g), "env_steps": _mean(r["env_steps"] for r in g),
             "wall_s_mean": _mean(r.get("wall_s") for r in g),
-            "time_fraction_mean": _mean_fractions([time_fractions(r.get("time_split_s")) for r in g])}
+            "time_fraction_mean": _mean_fractions([time_fractions(r.get("time_split_s")) for r in g]),
+            "time_fraction_runs": sum(1 for r in g if r.get("time_split_s"))}
     comparisons = {}
     for t, e in {(r["task"], r["eps"]) for r in rows}:
         sub = [r for r in rows if r["task"] == t and r["eps"] == e]
@@ -539,7 +540,9 @@ def markdown_table(report: dict) -> str:
                 wall = "—" if v["wall_s_mean"] is None else f"{v['wall_s_mean'] / 60:.0f} min"
                 share = v.get("time_fraction_mean")
                 if share and v["wall_s_mean"] is not None:  # runs that kept timing rows: where the time went
-                    wall += f" ({_pct(share['reward'])} reward rounds, {_pct(share['update'])} SAC updates)"
+                    timed = v.get("time_fraction_runs", len(v["seeds"]))
+                    subset = "" if timed == len(v["seeds"]) else f"; {timed} of {len(v['seeds'])} runs timed"
+                    wall += f" ({_pct(share['reward'])} reward rounds, {_pct(share['update'])} SAC updates{subset})"
                 lines.append(f"| {names.get(m, m)} | {e} | {len(v['seeds'])} | {spread} | {per_seed}% | "
                              f"{_pct(v['auc_mean'])} | {clean} | {v['labels']:.0f} | {v['env_steps']:.0f} | {wall} |")
     eff = report["summary"].get("label_efficiency") or {}
