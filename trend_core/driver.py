@@ -42,8 +42,9 @@ def reward_round(learner: TrendLearner, teacher: ScriptedTeacher) -> dict[str, f
 class PhaseClock:
     """Wall seconds the loop spends in each of its phases (BC pretraining, SAC updates, reward rounds,
     evaluations, checkpoints; the rest is acting, env steps and bookkeeping). ``take`` returns the seconds since the
-    previous ``take`` and starts a new interval, so a run's ``timing`` rows sum to its training time
-    however often it was resumed. Timing only: nothing it measures feeds back into training."""
+    previous ``take`` and starts a new interval, so a run's ``timing`` rows sum to the time that made its
+    kept progress however often it was resumed (a killed process's time after its last checkpoint is
+    dropped with that progress). Timing only: nothing it measures feeds back into training."""
 
     PHASES = ("bc_pretrain", "update", "reward", "eval", "checkpoint")
 
