@@ -117,6 +117,8 @@ def main() -> None:
     p.add_argument("--bf16", action="store_true")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = p.parse_args()
+    if args.threads < 0:
+        p.error(f"--threads must be 0 (torch's default) or more, got {args.threads}")
     if args.threads:
         torch.set_num_threads(args.threads)
     pairs, epochs = (384, 2) if args.quick else (args.pairs, args.epochs)

@@ -8,7 +8,8 @@ teacher about ``query.per_round`` pairs. It is the yardstick for the distributed
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -52,8 +53,13 @@ class PhaseClock:
         self.start = time.perf_counter()
         self.seconds = dict.fromkeys(self.PHASES, 0.0)
 
-    def add(self, phase: str, since: float) -> None:
-        self.seconds[phase] += time.perf_counter() - since
+    @contextmanager
+    def phase(self, name: str) -> Iterator[None]:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] += time.perf_counter() - t
 
     def take(self) -> dict[str, float]:
         now = time.perf_counter()
@@ -115,17 +121,14 @@ class Trainer:
             self.noise.rng.bit_generator.state = d["noise_rng"]
 
     def checkpoint(self) -> Path:
-        t = time.perf_counter()
-        path = self._save_checkpoint()
-        self.clock.add("checkpoint", t)
+        with self.clock.phase("checkpoint"):
+            path = self.run.save_checkpoint(self.state_dict(), self.learner.env_steps,
+                                            self.cfg.train.checkpoint_keep)
         # Logged after the checkpoint, at its step: a resume truncates rows after the step it resumes from,
         # so every kept row covers time that produced kept progress.
         self.run.log("timing", env_steps=self.learner.env_steps, updates=self.learner.sac.updates,
                      **self.clock.take())
         return path
-
-    def _save_checkpoint(self) -> Path:
-        return self.run.save_checkpoint(self.state_dict(), self.learner.env_steps, self.cfg.train.checkpoint_keep)
 
     def resume(self) -> bool:
         path = self.run.latest_checkpoint()
@@ -161,36 +164,30 @@ class Trainer:
             ep_succ |= s
             rec.record(action, obs, r, s)
             lrn.steps_taken(1)
-            t_update = time.perf_counter()
-            while lrn.updates_owed():
-                self.last_update = lrn.owed_update()
-            self.clock.add("update", t_update)
+            with self.clock.phase("update"):
+                while lrn.updates_owed():
+                    self.last_update = lrn.owed_update()
             if rec.full or done:
                 lrn.add_segment(rec.emit("local", self.episode, lrn.policy_version))
                 rec.start(obs, t0=t)
                 if lrn.round_due():  # asked, labelled and trained at once: a lockstep round
-                    n_round, t_round = lrn.reward_rounds, time.perf_counter()
-                    record = reward_round(lrn, self.teacher)
-                    self.clock.add("reward", t_round)
+                    n_round = lrn.reward_rounds
+                    with self.clock.phase("reward"):
+                        record = reward_round(lrn, self.teacher)
                     self.run.log("reward", env_steps=lrn.env_steps, asked_at=lrn.env_steps, round=n_round, **record)
         self.episode += 1
         # action_sum fingerprints the episode's actions: equal runs give equal sums.
         return {"episode_return": ep_ret, "episode_success": float(ep_succ), "action_sum": act_sum}
 
     def evaluate(self) -> dict[str, float]:
-        t = time.perf_counter()
-        try:
-            return self._evaluate()
-        finally:
-            self.clock.add("eval", t)
-
-    def _evaluate(self) -> dict[str, float]:
         learned = self.learner.reward_rounds > 0 and not self.cfg.train.oracle_reward
-        res = summary(evaluate(self.learner, self.eval_env, self.cfg.train.eval_episodes, self.clip,
-                               reward_hat=learned))
-        self.run.log("eval", env_steps=self.learner.env_steps, **res)
-        if self.clip is not None:
-            self.run.video("eval/video", self.clip.take(), self.learner.env_steps, self.cfg.train.eval_video_fps)
+        with self.clock.phase("eval"):
+            res = summary(evaluate(self.learner, self.eval_env, self.cfg.train.eval_episodes, self.clip,
+                                   reward_hat=learned))
+            self.run.log("eval", env_steps=self.learner.env_steps, **res)
+            if self.clip is not None:
+                self.run.video("eval/video", self.clip.take(), self.learner.env_steps,
+                               self.cfg.train.eval_video_fps)
         return res
 
     def train(self, resume: bool = True, on_step: Callable[[np.ndarray], None] | None = None) -> dict:
@@ -249,17 +246,11 @@ class Trainer:
         steps = self.cfg.bc.pretrain_steps if self.learner.demos is not None else 0
         if not steps:
             return []
-        t = time.perf_counter()
-        try:
-            return self._pretrain_steps(steps)
-        finally:
-            self.clock.add("bc_pretrain", t)
-
-    def _pretrain_steps(self, steps: int) -> list[float]:
         bar = self._bar(steps, 0, desc="BC pretraining")
-        losses = self.learner.pretrain_bc(
-            progress=(lambda n, loss: (bar.update(n), bar.set_postfix(loss=f"{loss:.4f}", refresh=False)))
-            if bar is not None else None)
+        with self.clock.phase("bc_pretrain"):
+            losses = self.learner.pretrain_bc(
+                progress=(lambda n, loss: (bar.update(n), bar.set_postfix(loss=f"{loss:.4f}", refresh=False)))
+                if bar is not None else None)
         if bar is not None:
             bar.close()
         return losses
