@@ -157,6 +157,13 @@ PROTOCOLS = {
     # is lowest exactly where they disagree, off the labelled states.
     "cpu-anchor-r4-fp-pink-pess": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "sac.noise_beta=1",
                                             "sac.reward_pessimism=1.0"]),
+    # -pink-pess with uniform queries instead of disagreement sampling (2026-12-24, a screen): TREND
+    # 97 / 58 / 97% on seeds 0, 1, 4 against 81 / 75 / 68%, PEBBLE+demo 100 / 39% on seeds 1, 4 against
+    # 17 / 47%. Tri-teaching's models each train on a different subset and disagree most around the
+    # labels one peer dropped, so disagreement sampling asks where a peer's selection differs rather than
+    # where r_hat is unsure. The oracle and BC never query, so their runs are -pink-pess's and cpu-anchor's.
+    "cpu-anchor-r4-fp-pink-pess-unif": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "sac.noise_beta=1",
+                                                 "sac.reward_pessimism=1.0", "query.sampling=uniform"]),
     # The demo pairs with pink noise and the pessimistic reward (2026-12-23): -dp's weakest seed (0,
     # 57%) never reached the buttons right of centre, which pink noise did on its 20k checkpoint
     # (probe: 0% -> 19%), and -pink-pess held seed 4 (68% against -pink's 43%) but not -dp's 73%.
