@@ -157,11 +157,12 @@ PROTOCOLS = {
     # is lowest exactly where they disagree, off the labelled states.
     "cpu-anchor-r4-fp-pink-pess": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "sac.noise_beta=1",
                                             "sac.reward_pessimism=1.0"]),
-    # -pink-pess with uniform queries instead of disagreement sampling (2026-12-24, a screen): TREND
-    # 97 / 58 / 97% on seeds 0, 1, 4 against 81 / 75 / 68%, PEBBLE+demo 100 / 39% on seeds 1, 4 against
-    # 17 / 47%. Tri-teaching's models each train on a different subset and disagree most around the
-    # labels one peer dropped, so disagreement sampling asks where a peer's selection differs rather than
-    # where r_hat is unsure. The oracle and BC never query, so their runs are -pink-pess's and cpu-anchor's.
+    # -pink-pess with uniform queries instead of disagreement sampling (2026-12-24/25): tri-teaching's
+    # models each train on a different subset and disagree most around the labels one peer dropped, so
+    # disagreement sampling may ask where a peer's selection differs rather than where r_hat is unsure.
+    # TREND 97 / 58 / 55 / 86 / 97% on seeds 0-4 against 81 / 75 / 93 / 73 / 68% (paired +1 +- 12),
+    # PEBBLE+demo 100 / 39% on seeds 1, 4 against 17 / 47%: not a lever for TREND's margin.
+    # The oracle and BC never query, so their runs are -pink-pess's and cpu-anchor's.
     "cpu-anchor-r4-fp-pink-pess-unif": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "sac.noise_beta=1",
                                                  "sac.reward_pessimism=1.0", "query.sampling=uniform"]),
     # The demo pairs with pink noise and the pessimistic reward (2026-12-23): -dp's weakest seed (0,
