@@ -340,7 +340,8 @@ def main_checkpoint(args) -> dict:
                                       "reinit_each_round": False, **args.reward_set})
             sel = SelectionConfig(**{**run_selection, **VARIANTS[v], **args.selection_set})
             torch.manual_seed(seed)
-            ens = RewardEnsemble(obs.shape[-1], act.shape[-1], cfg.ensemble_size, cfg.hidden, cfg.layers, seed)
+            ens = RewardEnsemble(obs.shape[-1], act.shape[-1], cfg.ensemble_size, cfg.hidden, cfg.layers, seed,
+                                 cfg.use_action)
             trainer = RewardTrainer(ens, cfg, sel, torch.device("cpu"), seed)
             data = PreferenceDataset(obs.shape[-1], act.shape[-1], obs.shape[2], len(y))
             t = time.time()

@@ -165,6 +165,12 @@ PROTOCOLS = {
     # The oracle and BC never query, so their runs are -pink-pess's and cpu-anchor's.
     "cpu-anchor-r4-fp-pink-pess-unif": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "sac.noise_beta=1",
                                                  "sac.reward_pessimism=1.0", "query.sampling=uniform"]),
+    # -pink-pess with a reward of the state alone (2026-12-25, reward.use_action = false), every method
+    # alike: Meta-World's reward reads only the state, so a learned r_hat(s, a)'s dependence on the
+    # action is fitted from correlation, and the actor climbs dr_hat/da directly (it is part of dQ/da).
+    # The oracle and BC never use r_hat, so their runs are -pink-pess's and cpu-anchor's.
+    "cpu-anchor-r4-fp-pink-pess-state": cpu_grid([*ANCHOR_R4, "bc.frozen_prior_weight=0.02", "sac.noise_beta=1",
+                                                  "sac.reward_pessimism=1.0", "reward.use_action=false"]),
     # The demo pairs with pink noise and the pessimistic reward (2026-12-23): -dp's weakest seed (0,
     # 57%) never reached the buttons right of centre, which pink noise did on its 20k checkpoint
     # (probe: 0% -> 19%), and -pink-pess held seed 4 (68% against -pink's 43%) but not -dp's 73%.

@@ -41,7 +41,9 @@ class SacView:
         w0 = learner["ensemble"]["layers.0.weight"]  # (K, in, out)
         self.k, act_dim = w0.shape[0], learner["replay"]["act"].shape[1]
         rc = cfg["reward"]
-        self.ens = RewardEnsemble(w0.shape[1] - act_dim, act_dim, self.k, rc["hidden"], rc["layers"], 0)
+        use_action = rc.get("use_action", True)
+        obs_dim = learner["replay"]["obs"].shape[1]
+        self.ens = RewardEnsemble(obs_dim, act_dim, self.k, rc["hidden"], rc["layers"], 0, use_action)
         self.ens.load_state_dict(learner["ensemble"])
         norm = learner["member_norm"]
         self.norm = None if norm is None else torch.as_tensor(norm)

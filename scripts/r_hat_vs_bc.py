@@ -150,7 +150,7 @@ def main() -> None:
         if args.retrain_epochs:
             rc = cfg.reward
             fresh = RewardEnsemble(spec.obs_dim, spec.act_dim, rc.ensemble_size, rc.hidden, rc.layers,
-                                   cfg.train.seed + 7919)
+                                   cfg.train.seed + 7919, rc.use_action)
             trainer = RewardTrainer(fresh, rc.model_copy(update={"epochs": args.retrain_epochs}), cfg.selection,
                                     torch.device("cpu"), cfg.train.seed + 7919)
             stats = trainer.train_round(lrn.prefs)

@@ -56,6 +56,13 @@ class RewardConfig(_Section):
     lr: float = Field(3e-4, gt=0)
     batch_size: int = Field(128, ge=2)  # pairs per minibatch
     epochs: int = Field(10, ge=1)  # PEBBLE's reward_update: epochs per round
+    # Beyond the paper (true: PEBBLE's r_hat(s, a)): false makes r_hat a function of the state alone,
+    # r_hat(s_t). Meta-World's reward is a function of the state (hand, object, goal); a teacher labels
+    # segments by what their states earned, so any dependence of a learned r_hat(s, a) on the action is
+    # learned from correlation only, and SAC's actor climbs its action gradient directly (dQ/da holds
+    # dr_hat/da at the current step). With r_hat(s) an action is credited only through the states it
+    # leads to. The segment return shifts by one step (s_0..s_{H-1} rather than the states reached).
+    use_action: bool = True
     early_stop_acc: float = Field(0.97, gt=0, le=1)
     # What the early stop measures: accuracy against the given labels (PEBBLE), or against the
     # targets the selector actually trained on (RIME: selected pairs, flips applied).

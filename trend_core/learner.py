@@ -59,7 +59,8 @@ class TrendLearner:
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         rc = cfg.reward
-        self.ensemble = RewardEnsemble(obs_dim, act_dim, rc.ensemble_size, rc.hidden, rc.layers, seed).to(self.device)
+        self.ensemble = RewardEnsemble(obs_dim, act_dim, rc.ensemble_size, rc.hidden, rc.layers, seed,
+                                      rc.use_action).to(self.device)
         self.reward_trainer = RewardTrainer(self.ensemble, rc, cfg.selection, self.device, seed)
         torch.manual_seed(seed + 1)
         self.sac = SAC(obs_dim, act_dim, cfg.sac, self.device, prior_anchor=cfg.bc.prior_anchor)

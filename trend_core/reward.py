@@ -61,9 +61,10 @@ class RewardEnsemble(nn.Module):
     ``members[k]`` is member k alone, a callable like a RewardModel."""
 
     def __init__(self, obs_dim: int, act_dim: int, k: int = 3, hidden: int = 256, layers: int = 3,
-                 seed: int = 0):
+                 seed: int = 0, use_action: bool = True):
         super().__init__()
-        dims = [obs_dim + act_dim] + [hidden] * layers + [1]
+        self.use_action = use_action  # False: r_hat(s), the action ignored (reward.use_action)
+        dims = [obs_dim + (act_dim if use_action else 0)] + [hidden] * layers + [1]
         self.layers = nn.ModuleList(EnsembleLinear(k, a, b) for a, b in zip(dims[:-1], dims[1:], strict=True))
         self.k = k
         for i in range(k):
@@ -80,6 +81,9 @@ class RewardEnsemble(nn.Module):
             inp, out = layer.weight.shape[1:]
             layer.set_member(i, nn.Linear(inp, out, device=layer.weight.device))
 
+    def _inputs(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return torch.cat([obs, act], dim=-1) if self.use_action else obs
+
     def _hidden(self, x: torch.Tensor, i: int | None) -> torch.Tensor:
         for j, layer in enumerate(self.layers):
             x = layer(x) if i is None else layer.member(i, x)
@@ -89,20 +93,20 @@ class RewardEnsemble(nn.Module):
 
     def forward_each(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Member k on its own inputs obs[k], act[k]: (K, ..., d) -> (K, ...) per-step rewards."""
-        x = torch.cat([obs, act], dim=-1)
+        x = self._inputs(obs, act)
         lead = x.shape[:-1]
         return self._hidden(x.reshape(self.k, -1, x.shape[-1]), None).reshape(lead)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Every member on the same inputs: (..., d) -> (K, ...) per-step rewards."""
-        x = torch.cat([obs, act], dim=-1)
+        x = self._inputs(obs, act)
         lead = x.shape[:-1]
         x = x.reshape(1, -1, x.shape[-1]).expand(self.k, -1, -1)
         return self._hidden(x, None).reshape(self.k, *lead)
 
     def member_forward(self, i: int, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Member i alone: (..., d) -> (...) per-step rewards."""
-        return self._hidden(torch.cat([obs, act], dim=-1), i)
+        return self._hidden(self._inputs(obs, act), i)
 
     @torch.no_grad()
     def reward(self, obs: torch.Tensor, act: torch.Tensor, pessimism: float = 0.0,

@@ -234,7 +234,8 @@ class RewardTrainer:
     def _probe_inputs(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Small stand-in minibatches (K, 4 pairs, 2, 3 steps, dim) for the compiled forward's self-test."""
         k, d_in = len(self.ensemble), self.ensemble.layers[0].weight.shape[1]
-        obs = torch.zeros(k, 4, 2, 3, d_in - 1, device=self.device)
+        obs_dim = d_in - 1 if self.ensemble.use_action else d_in  # a state reward reads no action
+        obs = torch.zeros(k, 4, 2, 3, obs_dim, device=self.device)
         return obs, torch.zeros(k, 4, 2, 3, 1, device=self.device)
 
     def _grow_cache(self, n: int) -> None:
