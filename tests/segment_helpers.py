@@ -29,6 +29,15 @@ def labelled_pairs(n: int, obs_dim: int, act_dim: int, h: int, seed: int = 0) ->
     return d
 
 
+def random_label_round(lrn, rng: np.random.Generator, h: int, obs_dim: int, act_dim: int) -> None:
+    """One reward round of a TrendLearner on six random segments, its queries answered at random."""
+    for e in range(6):
+        lrn.add_segment(random_segment(rng, e, h, obs_dim, act_dim))
+    queries = lrn.make_queries()
+    lrn.add_labels({q.query_id: float(rng.integers(0, 2)) for q in queries})
+    lrn.train_reward()
+
+
 def same_decode_result(a: Segment | BadMessage, b: Segment | BadMessage) -> bool:
     """Two decode results (Segment or BadMessage) are the same result; ``b``'s arrays writable."""
     if isinstance(a, BadMessage) or isinstance(b, BadMessage):

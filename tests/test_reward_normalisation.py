@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tests.segment_helpers import random_segment
+from tests.segment_helpers import random_label_round, random_segment
 from trend_core.config import load_config
 from trend_core.learner import TrendLearner
 from trend_core.segments import Segment
@@ -26,11 +26,7 @@ def _segment(rng: np.random.Generator, episode: int) -> Segment:
 
 
 def _one_round(lrn: TrendLearner, rng: np.random.Generator) -> None:
-    for e in range(6):
-        lrn.add_segment(_segment(rng, e))
-    queries = lrn.make_queries()
-    lrn.add_labels({q.query_id: float(rng.integers(0, 2)) for q in queries})
-    lrn.train_reward()
+    random_label_round(lrn, rng, H, OBS, ACT)
 
 
 def test_std_normalisation_gives_sac_unit_std_rewards_with_the_same_ranking():

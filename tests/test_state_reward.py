@@ -5,11 +5,11 @@ a run with it checkpoints and resumes; the default keeps PEBBLE's r_hat(s, a).""
 import numpy as np
 import torch
 
-from tests.segment_helpers import random_segment
+from tests.segment_helpers import labelled_pairs, random_label_round
 from trend_core.config import RewardConfig, SelectionConfig, load_config
 from trend_core.learner import TrendLearner
 from trend_core.reward import RewardEnsemble
-from trend_core.reward_training import PreferenceDataset, RewardTrainer
+from trend_core.reward_training import RewardTrainer
 
 OBS, ACT, H = 6, 2, 10
 
@@ -30,20 +30,13 @@ def test_a_state_reward_ignores_the_action_in_every_forward_and_the_default_does
 
 
 def test_a_state_reward_learns_to_rank_segments_by_a_reward_of_their_states():
-    rng = np.random.default_rng(0)
-    n = 400
-    obs = rng.normal(size=(n, 2, H, OBS)).astype(np.float32)
-    act = rng.uniform(-1, 1, (n, 2, H, ACT)).astype(np.float32)
-    ret = obs[..., 0].sum(-1)  # true per-step reward: the state's first coordinate
-    y = (ret[:, 1] > ret[:, 0]).astype(np.float32)
-    data = PreferenceDataset(OBS, ACT, H, n)
-    data.add(obs[:300], act[:300], y[:300], y[:300])
+    data, held = labelled_pairs(300, OBS, ACT, H, seed=0), labelled_pairs(100, OBS, ACT, H, seed=1)
     cfg = RewardConfig(hidden=32, layers=2, epochs=30, early_stop_acc=1.0, lr=3e-3, use_action=False)
     ens = RewardEnsemble(OBS, ACT, 3, 32, 2, seed=0, use_action=False)
     RewardTrainer(ens, cfg, SelectionConfig(method="none"), torch.device("cpu"), seed=0).train_round(data)
     with torch.no_grad():
-        p = ens.preference_probs(torch.as_tensor(obs[300:]), torch.as_tensor(act[300:])).mean(0).numpy()
-    assert ((p > 0.5) == (y[300:] > 0.5)).mean() > 0.85  # held-out pairs (chance: 0.5)
+        p = ens.preference_probs(torch.as_tensor(held.obs), torch.as_tensor(held.act)).mean(0).numpy()
+    assert ((p > 0.5) == (held.y > 0.5)).mean() > 0.85  # held-out pairs (chance: 0.5)
 
 
 def _learner(use_action: bool, pessimism: float) -> TrendLearner:
@@ -56,18 +49,10 @@ def _learner(use_action: bool, pessimism: float) -> TrendLearner:
     return TrendLearner(cfg, OBS, ACT)
 
 
-def _one_round(lrn: TrendLearner, rng: np.random.Generator) -> None:
-    for e in range(6):
-        lrn.add_segment(random_segment(rng, e, H, OBS, ACT))
-    queries = lrn.make_queries()
-    lrn.add_labels({q.query_id: float(rng.integers(0, 2)) for q in queries})
-    lrn.train_reward()
-
-
 def test_the_learner_with_a_state_reward_gives_sac_the_same_reward_for_any_action_and_resumes():
     rng = np.random.default_rng(3)
     lrn = _learner(use_action=False, pessimism=1.0)
-    _one_round(lrn, rng)
+    random_label_round(lrn, rng, H, OBS, ACT)
     n = len(lrn.replay)
     obs = lrn.replay.obs[:n]
     other = rng.uniform(-1, 1, lrn.replay.act[:n].shape).astype(np.float32)
